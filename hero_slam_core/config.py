@@ -1,0 +1,259 @@
+"""Typed configuration: nested dataclasses filled from YAML files.
+
+A run's configuration is a stack of YAML files (the dataset's file, the optional ``cpu``
+profile, the user's ``--config`` files), merged key by key in that order and then checked
+against the dataclasses below. Unknown or ill-typed keys are errors that name the key and
+the file, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+
+
+
+def shipped_config_dir() -> Path:
+    """Folder of the shipped YAML files: the checkout's ``config/`` or the installed share copy."""
+    checkout = Path(__file__).resolve().parent.parent / "config"
+    if checkout.is_dir():
+        return checkout
+    return Path(sys.prefix) / "share" / "hero_slam_ros" / "config"
+
+
+@dataclass
+class FieldConfig:
+    """Neural field: hash grid + OneBlob encodings and the two decoders (REFERENCE 1)."""
+
+    n_levels: int = 16
+    features_per_level: int = 2
+    log2_hashmap_size: int = 16
+    base_resolution: int = 16
+    finest_voxel: float = 0.02  # metres; finest grid resolution = bound extent / finest_voxel
+    oneblob_bins: int = 16
+    hidden_dim: int = 32
+    geo_feat_dim: int = 15
+    n_layers: int = 2  # linear layers per decoder
+
+
+@dataclass
+class RenderConfig:
+    """Ray sampling and SDF-to-weight conversion."""
+
+    near: float = 0.0
+    far: float = 5.0
+    n_uniform: int = 64
+    n_near_surface: int = 21
+    near_surface_range: float = 0.25  # metres either side of the measured depth
+    truncation: float = 0.05  # metres
+    perturb: bool = True  # jitter uniform samples inside their bins while optimising
+
+
+@dataclass
+class LossWeights:
+    """Weights of the rendering losses (Co-SLAM defaults for TUM)."""
+
+    rgb: float = 1.0
+    depth: float = 0.1
+    sdf: float = 5000.0
+    free_space: float = 10.0
+    smooth: float = 1e-8
+
+
+@dataclass
+class TrackingConfig:
+    """Frame-to-model pose optimisation."""
+
+    iterations: int = 10
+    n_pixels: int = 1024
+    border: int = 20  # pixels ignored at each image edge
+    lr_rotation: float = 0.01
+    lr_translation: float = 0.01
+    constant_velocity: bool = True
+    keep_best: bool = True  # return the lowest-loss pose rather than the last one
+    # Tracking quality: loss relative to the running median of accepted frames.
+    weak_loss_ratio: float = 3.0
+    lost_loss_ratio: float = 10.0
+    # Depth-validity share of the sampled pixels below which a frame is at best "weak".
+    min_valid_fraction: float = 0.2
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe database: which frames become keyframes and what they keep."""
+
+    every: int = 5
+    pixel_fraction: float = 0.05
+    max_keyframes: int = 400  # memory bound; thinning keeps the first and spreads the rest
+
+
+@dataclass
+class MappingConfig:
+    """Global bundle adjustment of field and keyframe poses."""
+
+    map_every: int = 5
+    iterations: int = 20
+    first_frame_iterations: int = 1000
+    n_rays: int = 2048
+    current_frame_rays: int = 256  # extra rays from the newest frame each iteration
+    lr_field: float = 0.01
+    lr_rotation: float = 0.001
+    lr_translation: float = 0.001
+    optimise_poses: bool = True
+    pose_accumulation: int = 5  # iterations over which keyframe-pose gradients accumulate
+    smooth_points: int = 64  # lattice points per smoothness term
+    smooth_voxel: float = 0.04  # metres between lattice points
+    background: bool = False  # run bundle adjustment in a worker thread
+
+
+@dataclass
+class SceneConfig:
+    """Scene bounds used to normalise points into the grid."""
+
+    # [[xmin, xmax], [ymin, ymax], [zmin, zmax]] in world metres; empty = estimate.
+    bounds: list[list[float]] = field(default_factory=list)
+    bounds_margin: float = 0.5  # metres added around estimated bounds
+    bounds_from_frames: int = 1  # frames whose depth estimates the bounds
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes at the end."""
+
+    mesh_voxel: float = 0.03  # metres, marching-cubes grid spacing
+    cloud_points: int = 200_000  # maximum points in cloud.ply
+
+
+@dataclass
+class SlamConfig:
+    """Everything a :class:`~hero_slam_core.slam.Slam` needs."""
+
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    seed: int = 0
+    threads: int = 0  # torch intra-op threads; 0 = torch default
+    field: FieldConfig = field(default_factory=FieldConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def config_path(name: str) -> Path:
+    """Path of a shipped configuration file by short name (``tum``, ``cpu``...)."""
+    folder = shipped_config_dir()
+    path = folder / f"{name}.yaml"
+    if not path.is_file():
+        shipped = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"no shipped configuration '{name}' (have: {', '.join(shipped)})")
+    return path
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    """Read one YAML mapping, with errors that name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"configuration file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge; mappings merge key by key, anything else is replaced."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(paths: list[Path] | tuple[Path, ...], overrides: dict[str, Any] | None = None) -> SlamConfig:
+    """Merge YAML files (later wins), apply ``overrides`` and build a checked SlamConfig."""
+    data: dict[str, Any] = {}
+    sources = []
+    for path in paths:
+        data = merge(data, read_yaml(path))
+        sources.append(str(path))
+    if overrides:
+        data = merge(data, overrides)
+    where = ", ".join(sources) if sources else "defaults"
+    return from_dict(SlamConfig, data, where=where)
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "config", prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: '{prefix.rstrip('.') or 'top level'}' must be a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            known = ", ".join(sorted(names))
+            raise ConfigError(f"{where}: unknown key '{prefix}{key}' (known keys here: {known})")
+    kwargs = {}
+    for key, value in data.items():
+        kwargs[key] = _check_value(hints[key], value, where, f"{prefix}{key}")
+    return cls(**kwargs)
+
+
+def _check_value(hint: Any, value: Any, where: str, key: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, where, prefix=f"{key}.")
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for option in typing.get_args(hint):
+            if option is type(None) and value is None:
+                return None
+            try:
+                return _check_value(option, value, where, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[-1])
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: '{key}' must be a list, got {value!r}")
+        (item_hint,) = typing.get_args(hint)
+        return [_check_value(item_hint, v, where, f"{key}[{i}]") for i, v in enumerate(value)]
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: '{key}' must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: '{key}' must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: '{key}' must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: '{key}' must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {hint!r} for '{key}'")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """Plain-dict form of a config, for metrics.json and logs."""
+    return dataclasses.asdict(config)

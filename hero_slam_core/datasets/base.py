@@ -1,0 +1,144 @@
+"""What every dataset reader yields: frames in time order with one undistorted camera."""
+
+from __future__ import annotations
+
+import abc
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from ..errors import DatasetError
+from ..geometry import PinholeCamera
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Frame:
+    """One RGB-D observation, already undistorted.
+
+    ``color`` is float32 RGB in [0, 1] (H, W, 3); ``depth`` float32 metres (H, W) with 0 for
+    missing; ``gt_pose`` the 4x4 camera-to-world ground truth when the dataset has one.
+    """
+
+    index: int
+    timestamp: float
+    color: np.ndarray
+    depth: np.ndarray
+    camera: PinholeCamera
+    gt_pose: np.ndarray | None = None
+
+    def __post_init__(self):
+        h, w = self.depth.shape[:2]
+        if self.color.shape[:2] != (h, w):
+            raise DatasetError(
+                f"frame {self.index}: colour {self.color.shape[1]}x{self.color.shape[0]} "
+                f"and depth {w}x{h} differ in size"
+            )
+        if (self.camera.width, self.camera.height) != (w, h):
+            raise DatasetError(
+                f"frame {self.index}: image {w}x{h} does not match camera {self.camera.width}x{self.camera.height}"
+            )
+
+
+class RGBDSequence(abc.ABC):
+    """A dataset sequence: indexable, iterable, with the selected frames' metadata up front.
+
+    Subclasses fill ``entries`` (one per selected frame, in time order) and implement
+    :meth:`load`; selection by ``start``/``end``/``interval`` happens here once.
+    """
+
+    name: str
+    camera: PinholeCamera  # intrinsics of the frames this sequence yields (undistorted)
+
+    def __init__(self, root: Path, start: int = 0, end: int | None = None, interval: int = 1):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"dataset folder not found: {self.root}")
+        if interval < 1:
+            raise DatasetError(f"frame interval must be >= 1, got {interval}")
+        if start < 0:
+            raise DatasetError(f"start frame must be >= 0, got {start}")
+        self.start, self.end, self.interval = start, end, interval
+
+    def select(self, entries: list) -> list:
+        """Apply start/end/interval to the full entry list."""
+        chosen = entries[self.start : self.end : self.interval]
+        if not chosen:
+            raise DatasetError(
+                f"{self.root}: no frames left after start={self.start}, end={self.end}, "
+                f"interval={self.interval} (sequence has {len(entries)})"
+            )
+        return chosen
+
+    @property
+    @abc.abstractmethod
+    def timestamps(self) -> np.ndarray:
+        """Timestamps (seconds) of the selected frames."""
+
+    @property
+    def gt_poses(self) -> np.ndarray | None:
+        """Ground-truth camera-to-world poses (N, 4, 4) of the selected frames, or None."""
+        return None
+
+    @property
+    def gt_trajectory(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Full ground truth (timestamps, poses) for evaluation; defaults to the selected frames."""
+        poses = self.gt_poses
+        return None if poses is None else (self.timestamps, poses)
+
+    @abc.abstractmethod
+    def __len__(self) -> int: ...
+
+    @abc.abstractmethod
+    def load(self, i: int) -> Frame:
+        """Read selected frame ``i`` from disk."""
+
+    def __getitem__(self, i: int) -> Frame:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self.load(i)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self.load(i)
+
+
+def read_color(path: Path) -> np.ndarray:
+    """Colour image -> float32 RGB in [0, 1]; a clear error naming the file otherwise."""
+    if not Path(path).is_file():
+        raise DatasetError(f"colour image not found: {path}")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"cannot decode colour image: {path}")
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    else:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    return image.astype(np.float32) / scale
+
+
+def read_depth(path: Path, scale: float, expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """16-bit depth PNG -> float32 metres (value / ``scale``), checking type and size."""
+    if not Path(path).is_file():
+        raise DatasetError(f"depth image not found: {path}")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"cannot decode depth image: {path}")
+    if image.ndim != 2 or image.dtype != np.uint16:
+        raise DatasetError(
+            f"depth image {path} must be single-channel 16-bit, got {image.dtype} with shape {image.shape}"
+        )
+    if expected_size is not None and (image.shape[1], image.shape[0]) != tuple(expected_size):
+        raise DatasetError(
+            f"depth image {path} is {image.shape[1]}x{image.shape[0]}, expected "
+            f"{expected_size[0]}x{expected_size[1]}"
+        )
+    return image.astype(np.float32) / float(scale)

@@ -1,0 +1,220 @@
+"""Rigid-body geometry and the pinhole camera, one convention throughout.
+
+Conventions: OpenCV optical camera frame (x right, y down, z forward); poses are 4x4
+camera-to-world matrices; pose parameters are ``[axis-angle (3), translation (3)]``. All
+torch functions are differentiable and work on any leading batch shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+import torch
+
+from .errors import UserError
+
+_SMALL_ANGLE = 1e-4
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """Cross-product matrix of ``v`` (..., 3) -> (..., 3, 3)."""
+    zero = torch.zeros_like(v[..., 0])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return torch.stack(
+        [zero, -z, y, z, zero, -x, -y, x, zero], dim=-1
+    ).reshape(*v.shape[:-1], 3, 3)
+
+
+def _angle_coefficients(theta2: torch.Tensor):
+    """(sin t)/t, (1-cos t)/t^2, (t - sin t)/t^3 with Taylor series near zero."""
+    small = theta2 < _SMALL_ANGLE**2
+    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = torch.sqrt(safe2)
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / safe2)
+    c = torch.where(small, 1.0 / 6 - theta2 / 120, (theta - torch.sin(theta)) / (safe2 * theta))
+    return a, b, c
+
+
+def so3_exp(omega: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: axis-angle (..., 3) -> rotation matrix (..., 3, 3)."""
+    theta2 = (omega * omega).sum(-1)
+    a, b, _ = _angle_coefficients(theta2)
+    k = skew(omega)
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(k)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def so3_log(rotation: torch.Tensor) -> torch.Tensor:
+    """Rotation matrix (..., 3, 3) -> axis-angle (..., 3), valid for angles in [0, pi)."""
+    trace = rotation[..., 0, 0] + rotation[..., 1, 1] + rotation[..., 2, 2]
+    cos = ((trace - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
+    theta = torch.acos(cos)
+    vee = torch.stack(
+        [
+            rotation[..., 2, 1] - rotation[..., 1, 2],
+            rotation[..., 0, 2] - rotation[..., 2, 0],
+            rotation[..., 1, 0] - rotation[..., 0, 1],
+        ],
+        dim=-1,
+    )
+    small = theta < _SMALL_ANGLE
+    factor = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.sin(theta).clamp_min(1e-12)))
+    return factor[..., None] * vee
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Exponential map of twist ``[omega, v]`` (..., 6) -> pose (..., 4, 4)."""
+    omega, v = xi[..., :3], xi[..., 3:]
+    theta2 = (omega * omega).sum(-1)
+    a, b, c = _angle_coefficients(theta2)
+    k = skew(omega)
+    kk = k @ k
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(k)
+    rotation = eye + a[..., None, None] * k + b[..., None, None] * kk
+    jac = eye + b[..., None, None] * k + c[..., None, None] * kk
+    translation = (jac @ v[..., None])[..., 0]
+    return compose_rt(rotation, translation)
+
+
+def se3_log(pose: torch.Tensor) -> torch.Tensor:
+    """Logarithm of a pose (..., 4, 4) -> twist ``[omega, v]`` (..., 6)."""
+    rotation, translation = pose[..., :3, :3], pose[..., :3, 3]
+    omega = so3_log(rotation)
+    theta2 = (omega * omega).sum(-1)
+    a, b, _ = _angle_coefficients(theta2)
+    small = theta2 < _SMALL_ANGLE**2
+    # V^-1 = I - K/2 + (1 - a / (2 b)) / theta^2 K^2
+    coeff = torch.where(
+        small, 1.0 / 12 + theta2 / 720, (1 - a / (2 * b)) / torch.where(small, torch.ones_like(theta2), theta2)
+    )
+    k = skew(omega)
+    eye = torch.eye(3, dtype=pose.dtype, device=pose.device).expand_as(k)
+    jac_inv = eye - 0.5 * k + coeff[..., None, None] * (k @ k)
+    v = (jac_inv @ translation[..., None])[..., 0]
+    return torch.cat([omega, v], dim=-1)
+
+
+def compose_rt(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """Stack (..., 3, 3) rotation and (..., 3) translation into (..., 4, 4)."""
+    top = torch.cat([rotation, translation[..., None]], dim=-1)
+    bottom = torch.zeros(*rotation.shape[:-2], 1, 4, dtype=rotation.dtype, device=rotation.device)
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], dim=-2)
+
+
+def pose_from_params(params: torch.Tensor) -> torch.Tensor:
+    """``[axis-angle, translation]`` (..., 6) -> pose (..., 4, 4) (rotation and translation decoupled)."""
+    return compose_rt(so3_exp(params[..., :3]), params[..., 3:])
+
+
+def params_from_pose(pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`pose_from_params`."""
+    return torch.cat([so3_log(pose[..., :3, :3]), pose[..., :3, 3]], dim=-1)
+
+
+def invert_pose(pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of a rigid transform (..., 4, 4)."""
+    rt = pose[..., :3, :3].transpose(-1, -2)
+    return compose_rt(rt, -(rt @ pose[..., :3, 3:])[..., 0])
+
+
+def transform_points(pose: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply a pose (4, 4) to points (..., 3)."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """Rotation angle of a 3x3 matrix in degrees (for pose-error reports)."""
+    cos = (np.trace(rotation) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """Pinhole intrinsics with optional OpenCV distortion ``(k1, k2, p1, p2, k3)``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        if not (self.fx > 0 and self.fy > 0):
+            raise UserError(f"camera focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if self.width <= 0 or self.height <= 0:
+            raise UserError(f"camera size must be positive, got {self.width}x{self.height}")
+        if len(self.distortion) not in (0, 4, 5, 8):
+            raise UserError(f"distortion needs 4, 5 or 8 coefficients, got {len(self.distortion)}")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(abs(d) > 0 for d in self.distortion)
+
+    def without_distortion(self) -> PinholeCamera:
+        return replace(self, distortion=())
+
+    def with_size(self, width: int, height: int) -> PinholeCamera:
+        """Intrinsics for the same view resampled to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        return PinholeCamera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+            width, height, self.distortion,
+        )
+
+    @classmethod
+    def parse(cls, text: str, width: int, height: int) -> PinholeCamera:
+        """Parse ``fx,fy,cx,cy[,k1,k2,p1,p2,k3]`` (the CLI's ``--camera``)."""
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise UserError(f"--camera: expected comma-separated numbers, got '{text}'") from None
+        if len(values) not in (4, 8, 9):
+            raise UserError(f"--camera: expected fx,fy,cx,cy[,k1,k2,p1,p2[,k3]], got {len(values)} values")
+        return cls(*values[:4], width=width, height=height, distortion=tuple(values[4:]))
+
+    def undistort_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Remap tables that turn a distorted image into one of ``without_distortion()``."""
+        return cv2.initUndistortRectifyMap(
+            self.K, np.asarray(self.distortion, dtype=np.float64), None, self.K,
+            (self.width, self.height), cv2.CV_32FC1,
+        )
+
+    def undistort(self, color: np.ndarray, depth: np.ndarray, maps=None) -> tuple[np.ndarray, np.ndarray]:
+        """Undistort colour (bilinear) and depth (nearest, so edges never blend)."""
+        if not self.has_distortion:
+            return color, depth
+        map_x, map_y = maps if maps is not None else self.undistort_maps()
+        color = cv2.remap(color, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        depth = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        return color, depth
+
+
+def pixel_directions(camera: PinholeCamera, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Camera-frame ray directions with unit z for pixel coordinates (u, v)."""
+    x = (u - camera.cx) / camera.fx
+    y = (v - camera.cy) / camera.fy
+    return torch.stack([x, y, torch.ones_like(x)], dim=-1)
+
+
+def backproject(camera: PinholeCamera, u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Pixels with z-depth -> camera-frame points (..., 3)."""
+    return pixel_directions(camera, u, v) * depth[..., None]
+
+
+def project(camera: PinholeCamera, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Camera-frame points (..., 3) -> pixel u, v and depth z (z clamped away from 0)."""
+    z = points[..., 2]
+    safe_z = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
+    u = camera.fx * points[..., 0] / safe_z + camera.cx
+    v = camera.fy * points[..., 1] / safe_z + camera.cy
+    return u, v, z
