@@ -12,7 +12,7 @@ import dataclasses
 import sys
 import types
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +120,7 @@ class SceneConfig:
     """Scene bounds used to normalise points into the grid."""
 
     # [[xmin, xmax], [ymin, ymax], [zmin, zmax]] in world metres; empty = estimate.
-    bounds: list[list[float]] = field(default_factory=list)
+    bounds: list[list[float]] = dataclasses.field(default_factory=list)
     bounds_margin: float = 0.5  # metres added around estimated bounds
     bounds_from_frames: int = 1  # frames whose depth estimates the bounds
 
@@ -140,14 +140,14 @@ class SlamConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     seed: int = 0
     threads: int = 0  # torch intra-op threads; 0 = torch default
-    field: FieldConfig = field(default_factory=FieldConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
-    loss: LossWeights = field(default_factory=LossWeights)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
-    mapping: MappingConfig = field(default_factory=MappingConfig)
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    output: OutputConfig = field(default_factory=OutputConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    loss: LossWeights = dataclasses.field(default_factory=LossWeights)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = dataclasses.field(default_factory=KeyframeConfig)
+    mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
 
 def config_path(name: str) -> Path:

@@ -48,10 +48,12 @@ def so3_exp(omega: torch.Tensor) -> torch.Tensor:
 
 
 def so3_log(rotation: torch.Tensor) -> torch.Tensor:
-    """Rotation matrix (..., 3, 3) -> axis-angle (..., 3), valid for angles in [0, pi)."""
+    """Rotation matrix (..., 3, 3) -> axis-angle (..., 3), for angles in [0, pi).
+
+    atan2 of the sine (from the skew part) and the cosine (from the trace) keeps full
+    precision at small angles, where acos of the trace alone would not.
+    """
     trace = rotation[..., 0, 0] + rotation[..., 1, 1] + rotation[..., 2, 2]
-    cos = ((trace - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
-    theta = torch.acos(cos)
     vee = torch.stack(
         [
             rotation[..., 2, 1] - rotation[..., 1, 2],
@@ -60,8 +62,10 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
         ],
         dim=-1,
     )
+    sin = 0.5 * torch.linalg.vector_norm(vee, dim=-1)
+    theta = torch.atan2(sin, 0.5 * (trace - 1))
     small = theta < _SMALL_ANGLE
-    factor = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.sin(theta).clamp_min(1e-12)))
+    factor = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.where(small, torch.ones_like(sin), sin)))
     return factor[..., None] * vee
 
 
@@ -113,6 +117,16 @@ def pose_from_params(params: torch.Tensor) -> torch.Tensor:
 def params_from_pose(pose: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`pose_from_params`."""
     return torch.cat([so3_log(pose[..., :3, :3]), pose[..., :3, 3]], dim=-1)
+
+
+def update_pose(pose: torch.Tensor, rotation_delta: torch.Tensor, translation_delta: torch.Tensor) -> torch.Tensor:
+    """``pose`` with its rotation pre-multiplied by exp(rotation_delta) and its centre shifted.
+
+    The update rotates about the camera centre in world axes and is well conditioned at zero,
+    which is why optimisers work on these deltas rather than on absolute axis-angles.
+    """
+    rotation = so3_exp(rotation_delta) @ pose[..., :3, :3]
+    return compose_rt(rotation, pose[..., :3, 3] + translation_delta)
 
 
 def invert_pose(pose: torch.Tensor) -> torch.Tensor:

@@ -64,6 +64,7 @@ class RGBDSequence(abc.ABC):
         if start < 0:
             raise DatasetError(f"start frame must be >= 0, got {start}")
         self.start, self.end, self.interval = start, end, interval
+        self.name = self.root.resolve().name
 
     def select(self, entries: list) -> list:
         """Apply start/end/interval to the full entry list."""

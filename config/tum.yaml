@@ -1,0 +1,38 @@
+# TUM RGB-D (Co-SLAM's TUM values, REFERENCE.md section 1). Bounds are estimated from the
+# first frame unless scene.bounds is set (world frame = the first ground-truth pose's frame).
+device: auto
+render:
+  near: 0.0
+  far: 5.0
+  n_uniform: 64
+  n_near_surface: 21
+  near_surface_range: 0.25
+  truncation: 0.05
+loss:
+  rgb: 1.0
+  depth: 0.1
+  sdf: 5000.0
+  free_space: 10.0
+  smooth: 1.0e-8
+tracking:
+  iterations: 10
+  n_pixels: 1024
+  border: 20
+  lr_rotation: 0.01
+  lr_translation: 0.01
+keyframes:
+  every: 5
+  pixel_fraction: 0.05
+mapping:
+  map_every: 5
+  iterations: 20
+  first_frame_iterations: 1000
+  n_rays: 2048
+  lr_field: 0.01
+  lr_rotation: 0.001
+  lr_translation: 0.001
+  pose_accumulation: 5
+scene:
+  bounds_margin: 1.0
+output:
+  mesh_voxel: 0.02

@@ -1,0 +1,113 @@
+"""``hero-slam``: run, demo and eval from the command line.
+
+User errors (a missing folder, a typo in a YAML key, a malformed image) print one line and
+exit with status 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from .config import SlamConfig, config_path, load_config
+from .datasets import KINDS, open_dataset
+from .errors import UserError
+
+log = logging.getLogger("hero_slam")
+
+DEMO_FRAMES = 60
+
+
+def build_config(dataset: str, files: list[Path], device: str | None, full_budget: bool) -> SlamConfig:
+    """The dataset's shipped config, the ``cpu`` profile when running on a CPU, then the user's files."""
+    from .slam import resolve_device
+
+    stack = [config_path(dataset)]
+    overrides = {"device": device} if device else {}
+    base = load_config(stack + list(files), overrides)
+    if resolve_device(base.device).type == "cpu" and not full_budget:
+        stack.append(config_path("cpu"))
+        log.info("running on the CPU: applying the reduced 'cpu' profile (--full-budget disables it)")
+    return load_config(stack + list(files), overrides)
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, action="append", default=[], metavar="FILE",
+                        help="YAML overrides on top of the dataset's configuration (repeatable)")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: the config's, auto = CUDA when present)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
+    parser.add_argument("--full-budget", action="store_true",
+                        help="on a CPU, keep the dataset's full ray/iteration budget instead of the 'cpu' profile")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hero-slam", description="HERO-SLAM neural RGB-D SLAM")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run SLAM on a dataset sequence")
+    run.add_argument("--dataset", required=True, choices=KINDS)
+    run.add_argument("path", type=Path, help="sequence folder")
+    run.add_argument("--interval", type=int, default=1, metavar="N", help="use every N-th frame")
+    run.add_argument("--start", type=int, default=0, help="first frame index")
+    run.add_argument("--end", type=int, default=None, help="stop before this frame index")
+    run.add_argument("--camera", default=None, metavar="fx,fy,cx,cy[,k1,k2,p1,p2,k3]",
+                     help="intrinsics of a TUM-format folder recorded with another camera")
+    _add_run_arguments(run)
+
+    demo = sub.add_parser("demo", help="generate the synthetic demo sequence and run it with the CPU profile")
+    demo.add_argument("--frames", type=int, default=DEMO_FRAMES, help="frames in the generated sequence")
+    _add_run_arguments(demo)
+
+    ev = sub.add_parser("eval", help="ATE and RPE of an estimate against ground truth (TUM format)")
+    ev.add_argument("gt", type=Path)
+    ev.add_argument("est", type=Path)
+    ev.add_argument("--max-difference", type=float, default=0.02, help="association window in seconds")
+    return parser
+
+
+def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, **selection) -> int:
+    from .runner import run_sequence
+
+    cfg = build_config(dataset, args.config, args.device, args.full_budget)
+    sequence = open_dataset(dataset, path, **selection)
+    bounds = getattr(sequence, "scene_bounds", None) if not cfg.scene.bounds else None
+    log.info("%s: %d frames, camera %dx%d, device %s", path, len(sequence), sequence.camera.width,
+             sequence.camera.height, cfg.device)
+    summary = run_sequence(sequence, cfg, out, bounds=bounds, progress=not args.quiet)
+    ate_text = f"ATE RMSE: {summary.ate_rmse_cm:.3f} cm" if summary.ate_rmse_cm is not None else "no ground truth"
+    print(f"{summary.frames} frames at {summary.fps:.2f} fps; {ate_text}; outputs in {summary.out_dir}")
+    return 130 if summary.interrupted else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if args.command == "eval":
+            from .evaluation import evaluate_files
+
+            print(evaluate_files(args.gt, args.est, max_difference=args.max_difference))
+            return 0
+        if args.command == "run":
+            out = args.out or Path("hero_slam_output") / args.path.resolve().name
+            return _run(args, args.dataset, args.path, out, start=args.start, end=args.end,
+                        interval=args.interval, camera=args.camera)
+        if args.command == "demo":
+            from .datasets.synthetic import ensure_sequence
+
+            out = args.out or Path("hero_slam_demo")
+            data = ensure_sequence(out / "sequence", n_frames=args.frames)
+            log.info("demo sequence: %s", data)
+            return _run(args, "synthetic", data, out / "result")
+    except UserError as exc:
+        print(f"hero-slam: error: {exc}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

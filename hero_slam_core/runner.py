@@ -1,0 +1,154 @@
+"""Offline run of a dataset sequence through :class:`Slam`, and the files a run leaves behind.
+
+Outputs are written atomically at the end, and also when the run is interrupted (Ctrl-C),
+so a user never loses the trajectory computed so far.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import SlamConfig, to_dict
+from .datasets.base import RGBDSequence
+from .errors import UserError
+from .evaluation import ate, plot_trajectories, rpe
+from .io import write_cloud_ply, write_json_atomic, write_mesh_ply, write_tum_trajectory
+from .slam import STATES, Slam
+
+log = logging.getLogger(__name__)
+
+_RUNNING_ATE_EVERY = 10  # frames between running-ATE updates in the progress bar
+
+
+@dataclass
+class RunSummary:
+    """What a finished (or interrupted) run produced."""
+
+    out_dir: Path
+    frames: int
+    fps: float
+    ate_rmse_cm: float | None
+    interrupted: bool
+    metrics: dict = field(default_factory=dict)
+
+
+def _ate_cm(sequence: RGBDSequence, stamps: np.ndarray, poses: np.ndarray) -> float | None:
+    gt = sequence.gt_trajectory
+    if gt is None or len(stamps) < 3:
+        return None
+    try:
+        return 100 * ate(gt[0], gt[1], stamps, poses).rmse
+    except UserError:
+        return None
+
+
+def run_sequence(
+    sequence: RGBDSequence, cfg: SlamConfig, out_dir: Path, bounds: np.ndarray | None = None, progress: bool = True
+) -> RunSummary:
+    """Process every frame of ``sequence`` and write the outputs into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    slam = Slam(cfg, sequence.camera, bounds=bounds)
+    states: Counter[str] = Counter()
+    start = time.perf_counter()
+    interrupted = False
+    running_ate = None
+    bar = tqdm(total=len(sequence), unit="frame", disable=not progress, dynamic_ncols=True)
+    try:
+        for i in range(len(sequence)):
+            frame = sequence[i]
+            result = slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
+            states[result.state] += 1
+            if (i + 1) % _RUNNING_ATE_EVERY == 0:
+                running_ate = _ate_cm(sequence, *slam.trajectory())
+            postfix = {"fps": f"{(i + 1) / (time.perf_counter() - start):.2f}", "state": result.state}
+            if running_ate is not None:
+                postfix["ATE"] = f"{running_ate:.2f}cm"
+            bar.set_postfix(postfix, refresh=False)
+            bar.update(1)
+        slam.finish()
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted: writing the outputs computed so far to %s", out_dir)
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - start
+    return write_outputs(slam, sequence, cfg, out_dir, states, elapsed, interrupted)
+
+
+def write_outputs(
+    slam: Slam, sequence: RGBDSequence, cfg: SlamConfig, out_dir: Path, states: Counter, elapsed: float,
+    interrupted: bool,
+) -> RunSummary:
+    """trajectory.txt, mesh.ply, cloud.ply, metrics.json and trajectory.png (when there is a trajectory)."""
+    stamps, poses = slam.trajectory()
+    frames = len(stamps)
+    if frames:
+        write_tum_trajectory(out_dir / "trajectory.txt", stamps, poses)
+    mesh_start = time.perf_counter()
+    mesh = slam.mesh()
+    if len(mesh.faces):
+        write_mesh_ply(out_dir / "mesh.ply", mesh.vertices, mesh.faces, mesh.visual.vertex_colors[:, :3])
+    mesh_s = time.perf_counter() - mesh_start
+    points, colors = slam.cloud()
+    if len(points):
+        write_cloud_ply(out_dir / "cloud.ply", points, colors)
+
+    processed = sum(states.values())
+    metrics: dict = {
+        "frames": frames,
+        "frames_seen": processed,
+        "fps": processed / elapsed if elapsed > 0 else 0.0,
+        "states": {state: states.get(state, 0) for state in STATES},
+        "interrupted": interrupted,
+        "ate_rmse_cm": None,
+        "failed": None,
+        "rpe": None,
+        "timings": _timing_summary(slam, elapsed, mesh_s),
+        "keyframes": len(slam.keyframes) if slam.keyframes is not None else 0,
+        "device": str(slam.device),
+        "config": to_dict(cfg),
+    }
+    gt = sequence.gt_trajectory
+    ate_cm = None
+    if gt is not None and frames >= 3:
+        try:
+            result = ate(gt[0], gt[1], stamps, poses)
+            ate_cm = 100 * result.rmse
+            metrics.update(ate_rmse_cm=ate_cm, failed=result.failed, ate_max_cm=100 * result.max)
+            relative = rpe(gt[0], gt[1], stamps, poses, delta=1.0, delta_unit="frames")
+            metrics["rpe"] = {
+                "trans_rmse_cm_per_frame": 100 * relative.trans_rmse,
+                "rot_rmse_deg_per_frame": relative.rot_rmse_deg,
+                "pairs": relative.n_pairs,
+            }
+            plot_trajectories(out_dir / "trajectory.png", result.aligned_xyz, result.gt_xyz, sequence.name)
+        except UserError as exc:
+            log.warning("no evaluation against ground truth: %s", exc)
+    if ate_cm is None and frames >= 2:
+        plot_trajectories(out_dir / "trajectory.png", poses[:, :3, 3], None, sequence.name)
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    return RunSummary(out_dir, frames, metrics["fps"], ate_cm, interrupted, metrics)
+
+
+def _timing_summary(slam: Slam, elapsed: float, mesh_s: float) -> dict:
+    def stats(values: list[float]) -> dict:
+        if not values:
+            return {"count": 0}
+        arr = np.asarray(values)
+        return {"count": len(arr), "mean_ms": float(arr.mean()), "median_ms": float(np.median(arr)),
+                "total_s": float(arr.sum() / 1000)}
+
+    return {
+        "total_s": elapsed,
+        "tracking": stats(slam.timings["track_ms"]),
+        "mapping": stats(slam.timings["map_ms"]),
+        "mesh_extraction_s": mesh_s,
+    }

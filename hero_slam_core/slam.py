@@ -1,0 +1,292 @@
+"""The SLAM system: one ``process(frame)`` call per frame, tracking then mapping.
+
+Used identically by the CLI and the ROS nodes. Tracking runs in the caller's thread; mapping
+runs inline or, with ``mapping.background``, in a worker thread that shares the field under a
+lock. Poses of non-keyframes are kept relative to the keyframe they were tracked against, so
+bundle adjustment's corrections reach the whole trajectory.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .config import SlamConfig
+from .datasets.base import Frame
+from .field import SceneField
+from .frames import DeviceFrame
+from .geometry import PinholeCamera
+from .keyframes import KeyframeDatabase
+from .mapping.bounds import bounds_from_frames, configured_bounds
+from .mapping.export import extract_mesh, keyframe_cloud
+from .mapping.mapper import Mapper
+from .tracking.terms import RenderingTerm, TrackingContext, TrackingTerm
+from .tracking.tracker import Tracker, constant_velocity_guess
+
+log = logging.getLogger(__name__)
+
+STATES = ("init", "ok", "weak", "lost", "skipped")
+_MIN_VALID_DEPTH = 0.01  # frames with less valid depth than this share are skipped
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when present; an unavailable CUDA request is an error, not a silent CPU run."""
+    from .errors import ConfigError
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device '{name}' requested but CUDA is not available here (use --device cpu)")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"unknown device '{name}' (use auto, cpu or cuda)") from None
+
+
+@dataclass
+class FrameResult:
+    """What ``Slam.process`` reports for one frame."""
+
+    index: int
+    timestamp: float
+    pose: np.ndarray  # 4x4 camera-to-world as tracked (before later bundle adjustment)
+    state: str
+    is_keyframe: bool = False
+    loss: float = float("nan")
+    quality: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    message: str = ""
+
+
+@dataclass
+class _TrackedFrame:
+    timestamp: float
+    reference: int  # frame id of the keyframe the pose is relative to
+    relative: np.ndarray  # reference^-1 @ pose at tracking time
+
+
+class Slam:
+    """Neural implicit RGB-D SLAM on a stream of frames from one camera."""
+
+    def __init__(
+        self,
+        cfg: SlamConfig,
+        camera: PinholeCamera,
+        bounds: np.ndarray | None = None,
+        extra_terms: list[TrackingTerm] | None = None,
+    ):
+        self.cfg = cfg
+        self.camera = camera
+        self.device = resolve_device(cfg.device)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self.bounds = bounds if bounds is not None else configured_bounds(cfg.scene.bounds)
+        self.extra_terms = list(extra_terms or [])
+        # Guards the field: tracker and mapper iterations never interleave their forward/backward.
+        self.lock = threading.Lock()
+        self.reset()
+
+    # ----------------------------------------------------------------- lifecycle
+    def reset(self) -> None:
+        """Forget the map and the trajectory (a node's reset service, a restarted bag)."""
+        if getattr(self, "_worker", None) is not None:
+            self.finish()
+        torch.manual_seed(self.cfg.seed)
+        self.generator = torch.Generator().manual_seed(self.cfg.seed)
+        self.field: SceneField | None = None
+        self.keyframes: KeyframeDatabase | None = None
+        self.mapper: Mapper | None = None
+        self.tracker: Tracker | None = None
+        self._frames: dict[int, _TrackedFrame] = {}
+        self._order: list[int] = []
+        self._keyframe_poses: dict[int, np.ndarray] = {}
+        self._last_pose: torch.Tensor | None = None
+        self._before_last_pose: torch.Tensor | None = None
+        self._last_frame: DeviceFrame | None = None
+        self._since_keyframe = 0
+        self._since_map = 0
+        self._last_keyframe_id: int | None = None
+        self._queue: queue.Queue | None = None
+        self._worker: threading.Thread | None = None
+        self._worker_error: BaseException | None = None
+        self.timings: dict[str, list[float]] = {"track_ms": [], "map_ms": []}
+
+    @property
+    def initialised(self) -> bool:
+        return self.field is not None
+
+    def _initialise(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
+        if self.bounds is None:
+            self.bounds = bounds_from_frames(
+                [raw], [pose.cpu().numpy().astype(np.float64)], self.cfg.scene.bounds_margin, self.cfg.render.far
+            )
+            log.info("scene bounds estimated from the first frame: %s", np.round(self.bounds, 2).tolist())
+        self.field = SceneField(self.cfg.field, torch.as_tensor(self.bounds, dtype=torch.float32)).to(self.device)
+        self.keyframes = KeyframeDatabase(self.cfg.keyframes, self.camera, self.device, seed=self.cfg.seed)
+        self.mapper = Mapper(self.cfg, self.field, self.keyframes, self.generator, self.lock)
+        rendering = RenderingTerm(
+            lambda: self.field, self.cfg.render, self.cfg.loss, self.cfg.tracking.n_pixels,
+            self.cfg.tracking.border, self.generator,
+        )
+        self.tracker = Tracker(self.cfg.tracking, [rendering, *self.extra_terms], self.lock)
+        start = time.perf_counter()
+        self.mapper.initialise(frame, pose)
+        self.keyframes.add(frame, pose)
+        self._snapshot_keyframes()
+        self.timings["map_ms"].append(1000 * (time.perf_counter() - start))
+        if self.cfg.mapping.background:
+            self._queue = queue.Queue(maxsize=4)
+            self._worker = threading.Thread(target=self._mapping_loop, name="hero-slam-mapper", daemon=True)
+            self._worker.start()
+
+    def finish(self) -> None:
+        """Let queued mapping work complete and stop the mapping thread."""
+        if self._worker is not None:
+            self._queue.put(None)
+            self._worker.join()
+            self._worker = None
+        self._raise_worker_error()
+
+    # ------------------------------------------------------------------ per frame
+    def process(self, frame: Frame, initial_pose: np.ndarray | None = None) -> FrameResult:
+        """Track one frame and update the map; ``initial_pose`` fixes the first frame's pose."""
+        self._raise_worker_error()
+        valid = float((frame.depth > 0).mean())
+        if valid < _MIN_VALID_DEPTH or not np.isfinite(frame.depth).all():
+            reason = "non-finite depth values" if not np.isfinite(frame.depth).all() else f"only {valid:.1%} valid depth"
+            log.warning("frame %d (t=%.6f) skipped: %s", frame.index, frame.timestamp, reason)
+            pose = self._last_pose.cpu().numpy() if self._last_pose is not None else np.eye(4)
+            return FrameResult(frame.index, frame.timestamp, pose, "skipped", message=reason)
+        device_frame = DeviceFrame.from_frame(frame, self.device)
+        if not self.initialised:
+            start_pose = np.eye(4) if initial_pose is None else np.asarray(initial_pose, dtype=np.float64)
+            pose = torch.as_tensor(start_pose, dtype=torch.float32, device=self.device)
+            self._initialise(device_frame, frame, pose)
+            self._record(frame.index, frame.timestamp, pose, keyframe=True)
+            self._remember(device_frame, pose)
+            return FrameResult(frame.index, frame.timestamp, start_pose, "init", is_keyframe=True, quality=1.0,
+                               timings_ms={"map_ms": self.timings["map_ms"][-1]})
+
+        start = time.perf_counter()
+        guess = (
+            constant_velocity_guess(self._last_pose, self._before_last_pose)
+            if self.cfg.tracking.constant_velocity
+            else self._last_pose.clone()
+        )
+        context = TrackingContext(previous=self._last_frame, previous_pose=self._last_pose)
+        result = self.tracker.track(device_frame, guess, context)
+        track_ms = 1000 * (time.perf_counter() - start)
+        self.timings["track_ms"].append(track_ms)
+
+        self._since_keyframe += 1
+        self._since_map += 1
+        is_keyframe = result.state != "lost" and self._since_keyframe >= self.cfg.keyframes.every
+        run_mapping = result.state != "lost" and self._since_map >= self.cfg.mapping.map_every
+        self._record(frame.index, frame.timestamp, result.pose, keyframe=is_keyframe)
+        if result.state != "lost":
+            self._remember(device_frame, result.pose)
+        map_ms = 0.0
+        if is_keyframe or run_mapping:
+            if is_keyframe:
+                self._since_keyframe = 0
+            if run_mapping:
+                self._since_map = 0
+            start = time.perf_counter()
+            if self._worker is not None:
+                self._queue.put((device_frame, result.pose, is_keyframe, run_mapping))
+            else:
+                self._map(device_frame, result.pose, is_keyframe, run_mapping)
+            map_ms = 1000 * (time.perf_counter() - start)
+            self.timings["map_ms"].append(map_ms)
+        return FrameResult(
+            frame.index, frame.timestamp, result.pose.cpu().numpy().astype(np.float64), result.state,
+            is_keyframe=is_keyframe, loss=result.loss, quality=result.quality,
+            timings_ms={"track_ms": track_ms, "map_ms": map_ms},
+        )
+
+    def _remember(self, frame: DeviceFrame, pose: torch.Tensor) -> None:
+        self._before_last_pose, self._last_pose = self._last_pose, pose.detach()
+        self._last_frame = frame
+
+    def _record(self, frame_id: int, timestamp: float, pose: torch.Tensor, keyframe: bool) -> None:
+        """Store the pose relative to its keyframe (itself when it becomes one)."""
+        pose_np = pose.detach().cpu().numpy().astype(np.float64)
+        if keyframe:
+            self._keyframe_poses[frame_id] = pose_np
+            reference = frame_id
+        else:
+            reference = self._last_keyframe_id
+        rel = np.linalg.inv(self._keyframe_poses[reference]) @ pose_np
+        self._frames[frame_id] = _TrackedFrame(timestamp, reference, rel)
+        self._order.append(frame_id)
+        if keyframe:
+            self._last_keyframe_id = frame_id
+
+    def _map(self, frame: DeviceFrame, pose: torch.Tensor, is_keyframe: bool, run_mapping: bool) -> None:
+        if is_keyframe:
+            self.keyframes.add(frame, pose)
+        if run_mapping:
+            self.mapper.bundle_adjust(frame, pose)
+        self._snapshot_keyframes()
+
+    def _snapshot_keyframes(self) -> None:
+        poses = self.keyframes.poses.cpu().numpy().astype(np.float64)
+        for frame_id, pose in zip(self.keyframes.frame_ids, poses):
+            self._keyframe_poses[frame_id] = pose
+
+    def _mapping_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                self._map(*item)
+            except BaseException as exc:  # surfaced to the caller on its next call
+                self._worker_error = exc
+                return
+
+    def _raise_worker_error(self) -> None:
+        if self._worker_error is not None:
+            error, self._worker_error = self._worker_error, None
+            raise RuntimeError("the mapping thread failed") from error
+
+    # -------------------------------------------------------------------- outputs
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (N,) and camera-to-world poses (N, 4, 4) of every processed frame, BA-corrected."""
+        if not self._order:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        stamps = np.array([self._frames[i].timestamp for i in self._order])
+        poses = np.stack([self._keyframe_poses[self._frames[i].reference] @ self._frames[i].relative for i in self._order])
+        return stamps, poses
+
+    def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps and refined poses of the keyframes currently in the database."""
+        if self.keyframes is None or len(self.keyframes) == 0:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        return np.array(self.keyframes.timestamps), self.keyframes.poses.cpu().numpy().astype(np.float64)
+
+    def mesh(self, voxel: float | None = None):
+        """Coloured triangle mesh of the current field (empty before initialisation)."""
+        import trimesh
+
+        if not self.initialised:
+            return trimesh.Trimesh()
+        with self.lock:
+            return extract_mesh(
+                self.field, self.bounds, voxel or self.cfg.output.mesh_voxel, self.keyframes, self.device,
+                cull_tolerance=max(0.05, 2 * self.cfg.render.truncation),
+            )
+
+    def cloud(self) -> tuple[np.ndarray, np.ndarray]:
+        """Coloured points of the stored keyframe pixels at their refined poses."""
+        if not self.initialised:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        with self.lock:
+            return keyframe_cloud(self.keyframes, self.cfg.output.cloud_points, self.cfg.seed)
+

@@ -1,0 +1,40 @@
+"""Tracking quality: is this frame's loss in line with the recent well-tracked frames?"""
+
+from __future__ import annotations
+
+from collections import deque
+from statistics import median
+
+from ..config import TrackingConfig
+
+_HISTORY = 30
+
+
+class TrackingQuality:
+    """Classifies frames ok / weak / lost from the loss relative to a running median.
+
+    Absolute loss values depend on the scene and the configured weights; a ratio to the
+    recent accepted frames does not. Too little valid depth caps the state at ``weak``.
+    """
+
+    def __init__(self, cfg: TrackingConfig):
+        self.cfg = cfg
+        self.history: deque[float] = deque(maxlen=_HISTORY)
+
+    def reset(self) -> None:
+        self.history.clear()
+
+    def assess(self, loss: float, valid_fraction: float) -> tuple[str, float]:
+        if loss != loss or loss == float("inf"):
+            return "lost", 0.0
+        reference = median(self.history) if self.history else loss
+        ratio = loss / max(reference, 1e-12)
+        quality = min(1.0, 1.0 / max(ratio, 1e-12))
+        if ratio > self.cfg.lost_loss_ratio:
+            return "lost", quality
+        state = "weak" if ratio > self.cfg.weak_loss_ratio else "ok"
+        if valid_fraction < self.cfg.min_valid_fraction:
+            state = "weak"
+        if state == "ok":
+            self.history.append(loss)
+        return state, quality

@@ -1,0 +1,84 @@
+"""Tracking loss terms: the seam where rendering and feature-metric losses join.
+
+A tracking term is prepared once per frame (it may sample pixels, detect features, look at
+the previous frame) and then evaluated at candidate poses inside the optimisation loop. The
+tracker sums every term's weighted losses, so new families of losses plug in without the
+tracker changing.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from ..config import LossWeights, RenderConfig
+from ..frames import DeviceFrame, sample_pixels
+from ..geometry import pixel_directions
+from ..losses import rendering_losses
+from ..rendering import rays_from_directions, render_rays
+
+
+@dataclass
+class TrackingContext:
+    """What a term may use besides the current frame: the last tracked frame and its pose."""
+
+    previous: DeviceFrame | None = None
+    previous_pose: torch.Tensor | None = None
+
+
+class TrackingTerm(abc.ABC):
+    """One family of tracking losses, differentiable in the candidate pose."""
+
+    name: str = "term"
+
+    @abc.abstractmethod
+    def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
+        """Per-frame setup; returns False when the term has nothing to say about this frame."""
+
+    @abc.abstractmethod
+    def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Weighted loss terms at camera-to-world ``pose`` (4, 4); keys are reported per term."""
+
+
+class RenderingTerm(TrackingTerm):
+    """Co-SLAM's rendering losses on a fixed pixel sample of the current frame.
+
+    The pixel set is drawn once per frame so that losses at different candidate poses are
+    comparable (the tracker keeps the best-loss pose). ``field`` is a callable returning the
+    current field, because the mapper may rebuild it (reset) between frames.
+    """
+
+    name = "rendering"
+
+    def __init__(
+        self,
+        field: Callable[[], torch.nn.Module],
+        render: RenderConfig,
+        weights: LossWeights,
+        n_pixels: int,
+        border: int,
+        generator: torch.Generator,
+    ):
+        self.field = field
+        self.render = render
+        self.weights = weights
+        self.n_pixels = n_pixels
+        self.border = border
+        self.generator = generator
+        self._dirs = self._rgb = self._depth = None
+
+    def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
+        u, v = sample_pixels(frame, self.n_pixels, self.border, self.generator)
+        self._dirs = pixel_directions(frame.camera, u.float(), v.float())
+        self._rgb = frame.color[v, u]
+        self._depth = frame.depth[v, u]
+        return bool((self._depth > 0).any())
+
+    def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
+        origins, dirs = rays_from_directions(self._dirs, pose)
+        out = render_rays(self.field(), origins, dirs, self._depth, self.render, perturb=False)
+        terms = rendering_losses(out, self._rgb, self._depth, self.render.truncation, self.weights)
+        return {key: value for key, value in terms.items() if key != "total"}

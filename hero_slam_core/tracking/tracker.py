@@ -1,0 +1,79 @@
+"""Pose optimisation of one frame against the summed tracking terms."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import TrackingConfig
+from ..frames import DeviceFrame
+from ..geometry import invert_pose, update_pose
+from .quality import TrackingQuality
+from .terms import TrackingContext, TrackingTerm
+
+
+@dataclass
+class TrackingResult:
+    """Outcome of tracking one frame."""
+
+    pose: torch.Tensor  # (4, 4) camera-to-world
+    loss: float
+    state: str  # ok | weak | lost
+    quality: float  # 1 = as good as recent frames, towards 0 = worse
+    terms: dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
+
+
+def constant_velocity_guess(previous: torch.Tensor, before_previous: torch.Tensor | None) -> torch.Tensor:
+    """T_t = T_{t-1} T_{t-2}^-1 T_{t-1}: repeat the last motion (or stand still at the start)."""
+    if before_previous is None:
+        return previous.clone()
+    return previous @ invert_pose(before_previous) @ previous
+
+
+class Tracker:
+    """Adam on a pose update (axis-angle + translation), keeping the lowest-loss pose."""
+
+    def __init__(self, cfg: TrackingConfig, terms: list[TrackingTerm], lock: threading.Lock):
+        if not terms:
+            raise ValueError("the tracker needs at least one tracking term")
+        self.cfg = cfg
+        self.terms = terms
+        self.lock = lock
+        self.quality = TrackingQuality(cfg)
+
+    def track(self, frame: DeviceFrame, initial_pose: torch.Tensor, context: TrackingContext) -> TrackingResult:
+        active = [term for term in self.terms if term.prepare(frame, context)]
+        if not active:
+            return TrackingResult(pose=initial_pose.clone(), loss=float("inf"), state="lost", quality=0.0)
+        device = initial_pose.device
+        rot = torch.zeros(3, device=device, requires_grad=True)
+        trans = torch.zeros(3, device=device, requires_grad=True)
+        optimiser = torch.optim.Adam(
+            [{"params": [rot], "lr": self.cfg.lr_rotation}, {"params": [trans], "lr": self.cfg.lr_translation}]
+        )
+        best_loss, best_pose, best_terms = float("inf"), initial_pose.clone(), {}
+        for _ in range(self.cfg.iterations):
+            with self.lock:
+                pose = update_pose(initial_pose, rot, trans)
+                terms = {}
+                for term in active:
+                    terms.update(term.losses(pose))
+                total = sum(terms.values())
+                value = float(total.detach())
+                if value < best_loss or not self.cfg.keep_best:
+                    best_loss, best_pose = value, pose.detach().clone()
+                    best_terms = {k: float(v.detach()) for k, v in terms.items()}
+                optimiser.zero_grad(set_to_none=True)
+                total.backward()
+            optimiser.step()
+        if not self.cfg.keep_best:
+            with torch.no_grad():
+                best_pose = update_pose(initial_pose, rot, trans)
+        state, quality = self.quality.assess(best_loss, frame.valid_fraction)
+        return TrackingResult(
+            pose=best_pose, loss=best_loss, state=state, quality=quality, terms=best_terms,
+            iterations=self.cfg.iterations,
+        )

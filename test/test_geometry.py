@@ -1,0 +1,128 @@
+"""SE(3) maps, pose updates and the pinhole camera."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hero_slam_core.errors import UserError
+from hero_slam_core.geometry import (
+    PinholeCamera,
+    backproject,
+    invert_pose,
+    params_from_pose,
+    pose_from_params,
+    project,
+    se3_exp,
+    se3_log,
+    so3_exp,
+    so3_log,
+    update_pose,
+)
+
+torch.set_default_dtype(torch.float64)
+
+
+def random_twists(n, scale=1.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 6, generator=g) - 0.5) * 2 * scale
+
+
+def test_so3_exp_is_rotation_and_log_inverts():
+    omega = random_twists(50, 1.5)[:, :3]  # norms below pi: log is unique
+    rot = so3_exp(omega)
+    eye = torch.eye(3).expand_as(rot)
+    assert torch.allclose(rot @ rot.transpose(-1, -2), eye, atol=1e-12)
+    assert torch.allclose(torch.linalg.det(rot), torch.ones(50), atol=1e-12)
+    assert torch.allclose(so3_log(rot), omega, atol=1e-9)
+
+
+def test_so3_exp_matches_known_rotation():
+    rot = so3_exp(torch.tensor([0.0, 0.0, math.pi / 2]))
+    expected = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert torch.allclose(rot, expected, atol=1e-12)
+
+
+def test_se3_round_trip_including_small_angles():
+    xi = torch.cat([random_twists(20, 1.5), random_twists(5, 1e-6, seed=1)])
+    pose = se3_exp(xi)
+    assert torch.allclose(se3_log(pose), xi, atol=1e-9)
+    assert torch.allclose(se3_exp(se3_log(pose)), pose, atol=1e-12)
+
+
+def test_se3_exp_translation_uses_left_jacobian():
+    # A pure rotation about z by pi with v along x traces half a circle: translation (0, 2/pi, 0).
+    xi = torch.tensor([0.0, 0.0, math.pi, 1.0, 0.0, 0.0])
+    pose = se3_exp(xi)
+    assert torch.allclose(pose[:3, 3], torch.tensor([0.0, 2 / math.pi, 0.0]), atol=1e-12)
+
+
+def test_exp_gradients_match_finite_differences():
+    xi = random_twists(1, 0.8, seed=3)[0].requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: se3_exp(x), (xi,), eps=1e-6, atol=1e-6)
+    small = (random_twists(1, 1e-5, seed=4)[0]).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: pose_from_params(x), (small,), eps=1e-7, atol=1e-6)
+
+
+def test_pose_params_round_trip_and_inverse():
+    params = random_twists(10, 1.0, seed=5)
+    pose = pose_from_params(params)
+    assert torch.allclose(params_from_pose(pose), params, atol=1e-9)
+    assert torch.allclose(pose @ invert_pose(pose), torch.eye(4).expand(10, 4, 4), atol=1e-12)
+
+
+def test_update_pose_rotates_about_camera_centre():
+    pose = pose_from_params(torch.tensor([0.1, -0.2, 0.3, 1.0, 2.0, 3.0]))
+    moved = update_pose(pose, torch.tensor([0.0, 0.0, 0.5]), torch.zeros(3))
+    assert torch.allclose(moved[:3, 3], pose[:3, 3])
+    assert torch.allclose(moved[:3, :3], so3_exp(torch.tensor([0.0, 0.0, 0.5])) @ pose[:3, :3])
+    zero = update_pose(pose, torch.zeros(3), torch.zeros(3))
+    assert torch.allclose(zero, pose)
+
+
+def test_project_inverts_backproject():
+    cam = PinholeCamera(500.0, 510.0, 320.0, 240.0, 640, 480)
+    u = torch.tensor([0.0, 100.5, 639.0])
+    v = torch.tensor([0.0, 300.25, 479.0])
+    depth = torch.tensor([0.5, 2.0, 4.0])
+    points = backproject(cam, u, v, depth)
+    pu, pv, z = project(cam, points)
+    assert torch.allclose(pu, u) and torch.allclose(pv, v) and torch.allclose(z, depth)
+    # Optical frame: +x right, +y down.
+    assert points[0, 0] < 0 and points[0, 1] < 0
+
+
+def test_camera_validation_and_parse():
+    with pytest.raises(UserError, match="focal"):
+        PinholeCamera(0.0, 1.0, 0, 0, 10, 10)
+    cam = PinholeCamera.parse("517.3,516.5,318.6,255.3,0.2624,-0.9531,-0.0054,0.0026,1.1633", 640, 480)
+    assert cam.fx == 517.3 and cam.distortion[4] == 1.1633 and cam.has_distortion
+    with pytest.raises(UserError, match="--camera"):
+        PinholeCamera.parse("1,2,3", 640, 480)
+    with pytest.raises(UserError, match="numbers"):
+        PinholeCamera.parse("a,b,c,d", 640, 480)
+
+
+def test_with_size_keeps_pixel_geometry():
+    cam = PinholeCamera(600.0, 600.0, 599.5, 339.5, 1200, 680)
+    half = cam.with_size(600, 340)
+    assert half.fx == 300 and half.cx == pytest.approx(299.5) and half.cy == pytest.approx(169.5)
+
+
+def test_undistort_moves_pixels_where_opencv_says():
+    import cv2
+
+    cam = PinholeCamera(517.3, 516.5, 318.6, 255.3, 640, 480, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
+    color = np.zeros((480, 640, 3), np.float32)
+    depth = np.zeros((480, 640), np.float32)
+    # A bright dot at a distorted location should land at its undistorted location.
+    distorted = np.array([[[80.0, 60.0]]])
+    undist = cv2.undistortPoints(distorted, cam.K, np.array(cam.distortion), P=cam.K)[0, 0]
+    color[60, 80] = 1.0
+    depth[60, 80] = 2.0
+    out_color, out_depth = cam.undistort(color, depth)
+    ys, xs = np.nonzero(out_depth)
+    assert len(xs) >= 1
+    assert abs(xs.mean() - undist[0]) < 1.5 and abs(ys.mean() - undist[1]) < 1.5
+    assert set(np.unique(out_depth)) <= {0.0, 2.0}  # nearest-neighbour: depth never blends

@@ -1,0 +1,109 @@
+"""Tracker: the rendering term pulls a perturbed pose back to the truth on an analytic room."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from hero_slam_core.config import LossWeights, RenderConfig, TrackingConfig
+from hero_slam_core.frames import DeviceFrame
+from hero_slam_core.geometry import PinholeCamera, pixel_directions, pose_from_params, update_pose
+from hero_slam_core.tracking.quality import TrackingQuality
+from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
+from hero_slam_core.tracking.tracker import Tracker, constant_velocity_guess
+
+ROOM_LO = torch.tensor([-2.0, -1.5, -1.0])
+ROOM_HI = torch.tensor([2.0, 1.5, 3.0])
+TRUNC = 0.05
+
+
+def room_color(points):
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return torch.stack(
+        [0.5 + 0.4 * torch.sin(7 * x + 3 * y), 0.5 + 0.4 * torch.sin(5 * y - 4 * z), 0.5 + 0.4 * torch.cos(6 * z + 2 * x)],
+        dim=-1,
+    )
+
+
+class AnalyticRoom(torch.nn.Module):
+    """Inside of a box: SDF = distance to the nearest wall (positive inside), textured walls."""
+
+    def forward(self, points):
+        dist = torch.minimum(points - ROOM_LO, ROOM_HI - points).min(dim=-1).values
+        return (dist / TRUNC).clamp(-1, 1), room_color(points)
+
+
+def render_room(camera, pose):
+    """Exact depth and colour images of the room (ray-box exit intersection)."""
+    v, u = torch.meshgrid(torch.arange(camera.height).float(), torch.arange(camera.width).float(), indexing="ij")
+    dirs = pixel_directions(camera, u.reshape(-1), v.reshape(-1)) @ pose[:3, :3].T
+    origin = pose[:3, 3]
+    t_hi = torch.where(dirs > 0, (ROOM_HI - origin) / dirs, (ROOM_LO - origin) / dirs)
+    t = t_hi.min(dim=-1).values
+    hit = origin + dirs * t[:, None]
+    return room_color(hit).reshape(camera.height, camera.width, 3), t.reshape(camera.height, camera.width)
+
+
+CAM = PinholeCamera(120.0, 120.0, 40.0, 30.0, 80, 60)
+TRUE_POSE = pose_from_params(torch.tensor([0.05, 0.3, -0.02, 0.2, -0.1, 0.3]))
+
+
+def make_tracker(iterations=100):
+    cfg = TrackingConfig(iterations=iterations, n_pixels=1500, border=2, lr_rotation=0.01, lr_translation=0.01)
+    render = RenderConfig(near=0.1, far=6.0, n_uniform=32, n_near_surface=21, near_surface_range=0.25,
+                          truncation=TRUNC, perturb=False)
+    field = AnalyticRoom()
+    term = RenderingTerm(lambda: field, render, LossWeights(), cfg.n_pixels, cfg.border, torch.Generator().manual_seed(0))
+    return Tracker(cfg, [term], threading.Lock())
+
+
+def frame_at(pose):
+    color, depth = render_room(CAM, pose)
+    return DeviceFrame(index=1, timestamp=0.0, color=color, depth=depth, camera=CAM)
+
+
+def pose_error(a, b):
+    trans = (a[:3, 3] - b[:3, 3]).norm().item()
+    rel = a[:3, :3].T @ b[:3, :3]
+    angle = torch.rad2deg(torch.acos(((rel.trace() - 1) / 2).clamp(-1, 1))).item()
+    return trans, angle
+
+
+def test_rendering_term_reduces_pose_error():
+    start = update_pose(TRUE_POSE, torch.tensor([0.01, -0.015, 0.01]), torch.tensor([0.03, -0.02, 0.025]))
+    before = pose_error(start, TRUE_POSE)
+    result = make_tracker().track(frame_at(TRUE_POSE), start, TrackingContext())
+    after = pose_error(result.pose, TRUE_POSE)
+    assert before[0] > 0.04
+    assert after[0] < 0.3 * before[0], (before, after)
+    assert after[1] < before[1]
+    assert result.state == "ok" and np.isfinite(result.loss)
+    assert set(result.terms) == {"rgb", "depth", "sdf", "free_space"}
+
+
+def test_best_loss_pose_is_kept():
+    tracker = make_tracker(iterations=1)
+    result = tracker.track(frame_at(TRUE_POSE), TRUE_POSE.clone(), TrackingContext())
+    # One iteration: the only evaluated pose is the initial one, which is the truth.
+    assert torch.allclose(result.pose, TRUE_POSE)
+
+
+def test_constant_velocity_repeats_last_motion():
+    a = pose_from_params(torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    b = pose_from_params(torch.tensor([0.0, 0.1, 0.0, 0.1, 0.0, 0.0]))
+    c = constant_velocity_guess(b, a)
+    expected = b @ torch.linalg.inv(a) @ b
+    assert torch.allclose(c, expected)
+    assert torch.allclose(constant_velocity_guess(b, None), b)
+
+
+def test_quality_states_from_loss_ratio():
+    quality = TrackingQuality(TrackingConfig(weak_loss_ratio=3.0, lost_loss_ratio=10.0, min_valid_fraction=0.2))
+    for _ in range(5):
+        assert quality.assess(1.0, 0.9)[0] == "ok"
+    assert quality.assess(5.0, 0.9)[0] == "weak"
+    assert quality.assess(50.0, 0.9)[0] == "lost"
+    assert quality.assess(1.0, 0.1)[0] == "weak"
+    assert quality.assess(float("nan"), 0.9) == ("lost", 0.0)
+    assert quality.assess(1.0, 0.9)[1] == pytest.approx(1.0)
