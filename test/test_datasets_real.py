@@ -20,7 +20,7 @@ from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.replica import ReplicaSequence
 from hero_slam_core.datasets.scannet import ScanNetSequence
 from hero_slam_core.datasets.tum import FREIBURG_CAMERAS, TumSequence
-from hero_slam_core.errors import DatasetError
+from hero_slam_core.errors import DatasetError, UserError
 from hero_slam_core.geometry import PinholeCamera
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
@@ -397,7 +397,7 @@ def test_tum_missing_list_and_missing_image(tum_folder: Path):
 def test_tum_malformed_groundtruth_line(tum_folder: Path):
     with (tum_folder / "groundtruth.txt").open("a") as f:
         f.write("1305031103.0 1.0 2.0 3.0\n")
-    with pytest.raises(DatasetError, match=r"groundtruth\.txt:6"):
+    with pytest.raises(UserError, match=r"groundtruth\.txt:6"):
         TumSequence(tum_folder)
 
 

@@ -109,8 +109,8 @@ class RGBDSequence(abc.ABC):
             yield self.load(i)
 
 
-def read_color(path: Path) -> np.ndarray:
-    """Colour image -> float32 RGB in [0, 1]; a clear error naming the file otherwise."""
+def read_color(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Colour image -> float32 RGB in [0, 1], optionally checked to be ``expected_size`` = (w, h)."""
     if not Path(path).is_file():
         raise DatasetError(f"colour image not found: {path}")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -122,6 +122,11 @@ def read_color(path: Path) -> np.ndarray:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
     else:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if expected_size is not None and (image.shape[1], image.shape[0]) != tuple(expected_size):
+        raise DatasetError(
+            f"colour image {path} is {image.shape[1]}x{image.shape[0]}, expected "
+            f"{expected_size[0]}x{expected_size[1]}"
+        )
     scale = 65535.0 if image.dtype == np.uint16 else 255.0
     return image.astype(np.float32) / scale
 

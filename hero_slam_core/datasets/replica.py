@@ -15,8 +15,7 @@ import numpy as np
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .base import Frame, RGBDSequence, read_depth
-from .tum import read_color_of_size
+from .base import Frame, RGBDSequence, read_color, read_depth
 
 REPLICA_CAMERA = PinholeCamera(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_DEPTH_SCALE = 6553.5  # png value / 6553.5 = metres
@@ -117,6 +116,6 @@ class ReplicaSequence(RGBDSequence):
     def load(self, i: int) -> Frame:
         entry = self._entries[i]
         size = (self.camera.width, self.camera.height)
-        color = read_color_of_size(entry.color_path, size)
+        color = read_color(entry.color_path, size)
         depth = read_depth(entry.depth_path, self.depth_scale, size)
         return Frame(i, entry.number / REPLICA_FPS, color, depth, self.camera, entry.pose.copy())

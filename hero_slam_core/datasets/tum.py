@@ -17,6 +17,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import DatasetError
+from ..evaluation.trajectory import associate
+from ..io.trajectory_file import read_tum_trajectory
 from ..geometry import PinholeCamera
 from .base import Frame, RGBDSequence, read_color, read_depth
 
@@ -82,50 +84,11 @@ def read_tum_list(path: Path) -> list[tuple[float, str]]:
     return sorted(entries)
 
 
-def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``timestamp tx ty tz qx qy qz qw`` rows -> (timestamps (N,), camera-to-world (N, 4, 4))."""
-    stamps, values = [], []
-    for number, stamp, rest in _data_lines(path):
-        row = [_finite_number(t) for t in rest]
-        if len(row) != 7 or any(v is None for v in row):
-            raise DatasetError(f"{path}:{number}: expected 'timestamp tx ty tz qx qy qz qw'")
-        if np.linalg.norm(row[3:]) < 1e-9:
-            raise DatasetError(f"{path}:{number}: zero quaternion")
-        stamps.append(stamp)
-        values.append(row)
-    if not stamps:
-        raise DatasetError(f"no poses in {path}")
+def read_sorted_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth sorted by time (``pose_at`` bisects it)."""
+    stamps, poses = read_tum_trajectory(path)
     order = np.argsort(stamps, kind="stable")
-    values = np.asarray(values, dtype=np.float64)[order]
-    poses = np.tile(np.eye(4), (len(values), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(values[:, 3:]).as_matrix()  # scipy order = TUM order (x, y, z, w)
-    poses[:, :3, 3] = values[:, :3]
-    return np.asarray(stamps, dtype=np.float64)[order], poses
-
-
-def associate(first: np.ndarray, second: np.ndarray, max_offset: float) -> list[tuple[int, int]]:
-    """One-to-one pairs (i, j) with |first[i] - second[j]| < max_offset, closest pairs first.
-
-    Greedy by time difference like the benchmark's ``associate.py``; returned sorted by ``i``.
-    """
-    second = np.asarray(second, dtype=np.float64)
-    order = np.argsort(second, kind="stable")
-    ordered = second[order]
-    candidates = []
-    for i, stamp in enumerate(np.asarray(first, dtype=np.float64)):
-        lo = np.searchsorted(ordered, stamp - max_offset, side="left")
-        hi = np.searchsorted(ordered, stamp + max_offset, side="right")
-        for k in range(lo, hi):
-            offset = abs(stamp - ordered[k])
-            if offset < max_offset:
-                candidates.append((offset, i, int(order[k])))
-    used_first, used_second, pairs = set(), set(), []
-    for _, i, j in sorted(candidates):
-        if i not in used_first and j not in used_second:
-            used_first.add(i)
-            used_second.add(j)
-            pairs.append((i, j))
-    return sorted(pairs)
+    return stamps[order], poses[order]
 
 
 def pose_at(stamps: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray | None:
@@ -147,16 +110,6 @@ def pose_at(stamps: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray | Non
     pose[:3, :3] = Slerp([t0, t1], Rotation.from_matrix(poses[k - 1 : k + 1, :3, :3]))([t]).as_matrix()[0]
     pose[:3, 3] = (1 - alpha) * poses[k - 1, :3, 3] + alpha * poses[k, :3, 3]
     return pose
-
-
-def read_color_of_size(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """:func:`read_color`, and an error naming the file when it is not ``size`` = (w, h)."""
-    color = read_color(path)
-    if (color.shape[1], color.shape[0]) != tuple(size):
-        raise DatasetError(
-            f"colour image {path} is {color.shape[1]}x{color.shape[0]}, expected {size[0]}x{size[1]}"
-        )
-    return color
 
 
 @dataclass(frozen=True)
@@ -195,7 +148,7 @@ class TumSequence(RGBDSequence):
         self._maps = raw.undistort_maps() if raw.has_distortion else None
 
         gt_path = self.root / "groundtruth.txt"
-        self._trajectory = read_tum_trajectory(gt_path) if gt_path.is_file() else None
+        self._trajectory = read_sorted_trajectory(gt_path) if gt_path.is_file() else None
         self._entries: list[_TumEntry] = self.select(self._paired_entries())
         for entry in self._entries:
             for path in (entry.color_path, entry.depth_path):
@@ -205,7 +158,8 @@ class TumSequence(RGBDSequence):
     def _paired_entries(self) -> list[_TumEntry]:
         rgb = read_tum_list(self.root / "rgb.txt")
         depth = read_tum_list(self.root / "depth.txt")
-        pairs = associate([t for t, _ in rgb], [t for t, _ in depth], MAX_DEPTH_OFFSET)
+        rgb_idx, depth_idx = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in depth]), MAX_DEPTH_OFFSET)
+        pairs = list(zip(rgb_idx.tolist(), depth_idx.tolist()))
         if not pairs:
             raise DatasetError(f"{self.root}: no colour image has a depth image within {MAX_DEPTH_OFFSET} s")
         if len(pairs) < len(rgb):
@@ -240,7 +194,7 @@ class TumSequence(RGBDSequence):
     def load(self, i: int) -> Frame:
         entry = self._entries[i]
         size = (self._raw_camera.width, self._raw_camera.height)
-        color = read_color_of_size(entry.color_path, size)
+        color = read_color(entry.color_path, size)
         depth = read_depth(entry.depth_path, DEPTH_SCALE, size)
         color, depth = self._raw_camera.undistort(color, depth, self._maps)
         gt = None if entry.gt_pose is None else entry.gt_pose.copy()
