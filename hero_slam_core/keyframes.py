@@ -46,7 +46,7 @@ class KeyframeDatabase:
         self.timestamps: list[float] = []
         self.poses = torch.zeros(0, 4, 4, device=device)
         # (capacity, P, 7): direction xyz, rgb, depth; rows [0, len) are in use.
-        self._storage = torch.zeros(8, self.pixels_per_keyframe, 7, device=device)
+        self._storage = torch.zeros(min(8, cfg.max_keyframes + 1), self.pixels_per_keyframe, 7, device=device)
         self.cull_depths: list[torch.Tensor] = []
         self.dropped = 0
 

@@ -189,8 +189,9 @@ class Slam:
         is_keyframe = result.state != "lost" and self._since_keyframe >= self.cfg.keyframes.every
         run_mapping = result.state != "lost" and self._since_map >= self.cfg.mapping.map_every
         self._record(frame.index, frame.timestamp, result.pose, keyframe=is_keyframe)
-        if result.state != "lost":
-            self._remember(device_frame, result.pose)
+        # The motion model always continues from the newest estimate (a stale seed would make
+        # one bad frame unrecoverable); a lost frame only stays out of the map.
+        self._remember(device_frame, result.pose)
         map_ms = 0.0
         if is_keyframe or run_mapping:
             if is_keyframe:

@@ -68,7 +68,7 @@ class Mapper:
                 self.optimiser.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 self.optimiser.step()
-            loss = float(terms["total"])
+            loss = float(terms["total"].detach())
             self.iterations_run += 1
         return loss
 
@@ -106,7 +106,7 @@ class Mapper:
                 self.optimiser.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 self.optimiser.step()
-            loss = float(terms["total"])
+            loss = float(terms["total"].detach())
             self.iterations_run += 1
             if pose_optimiser is not None and ((it + 1) % cfg.pose_accumulation == 0 or it + 1 == cfg.iterations):
                 pose_optimiser.step()

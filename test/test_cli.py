@@ -1,0 +1,84 @@
+"""The hero-slam command line: exact output forms and user errors without tracebacks."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hero_slam_core.cli import main
+from hero_slam_core.io import write_tum_trajectory
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "hero_slam_core.cli", *map(str, args)], capture_output=True,
+                          text=True, cwd=REPO, timeout=120)
+
+
+def trajectory(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    stamps = np.arange(n) / 30.0
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, 3] = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)
+    return stamps, poses
+
+
+def test_eval_prints_ate_line(tmp_path, capsys):
+    stamps, poses = trajectory()
+    est = poses.copy()
+    est[:, 0, 3] += 0.02 * np.sign(np.arange(len(est)) % 2 - 0.5)  # +-2 cm: ATE ~2 cm
+    write_tum_trajectory(tmp_path / "gt.txt", stamps, poses)
+    write_tum_trajectory(tmp_path / "est.txt", stamps, est)
+    assert main(["eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("ATE RMSE: ") and out[0].endswith(" cm")
+    assert abs(float(out[0].split()[2]) - 2.0) < 0.1
+    assert any(line.startswith("RPE trans: ") for line in out)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "--dataset", "tum", "/nonexistent/folder"], "dataset folder not found: /nonexistent/folder"),
+        (["eval", "/nonexistent/gt.txt", "/nonexistent/est.txt"], "/nonexistent/gt.txt"),
+    ],
+)
+def test_user_errors_exit_2_without_traceback(args, message):
+    result = run_cli(*args)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_config_typo_is_named(tmp_path):
+    (tmp_path / "rgbd_dataset_freiburg1_x").mkdir()
+    bad = tmp_path / "typo.yaml"
+    bad.write_text("mapping:\n  iteratons: 3\n")
+    result = run_cli("run", "--dataset", "tum", tmp_path / "rgbd_dataset_freiburg1_x", "--config", bad)
+    assert result.returncode == 2
+    assert "mapping.iteratons" in result.stderr and "typo.yaml" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_image_is_named(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg3_test"
+    root.mkdir()
+    (root / "rgb.txt").write_text("1.0 rgb/1.0.png\n")
+    (root / "depth.txt").write_text("1.0 depth/1.0.png\n")
+    result = run_cli("run", "--dataset", "tum", root, "--out", tmp_path / "out")
+    assert result.returncode == 2
+    assert "rgb/1.0.png" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_cuda_request_without_cuda_is_a_clear_error(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    root = tmp_path / "rgbd_dataset_freiburg3_x"
+    root.mkdir()
+    result = run_cli("run", "--dataset", "tum", root, "--device", "cuda")
+    assert result.returncode == 2 and "CUDA is not available" in result.stderr
