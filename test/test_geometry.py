@@ -21,7 +21,15 @@ from hero_slam_core.geometry import (
     update_pose,
 )
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def double_precision():
+    """These checks need float64; restore the default so other test modules are unaffected."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def random_twists(n, scale=1.0, seed=0):
