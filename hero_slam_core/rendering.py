@@ -70,17 +70,22 @@ def sample_depths(target_depth: torch.Tensor, cfg: RenderConfig, perturb: bool) 
 def sdf_to_weights(sdf: torch.Tensor, z_vals: torch.Tensor, truncation: float) -> torch.Tensor:
     """Bell-shaped weights ``sigmoid(s/tr) * sigmoid(-s/tr)``, cut one truncation past the first surface.
 
-    ``s`` is the raw field output (truncation units), as Co-SLAM, so the bell is sharp in metres;
-    samples behind the first zero crossing plus one truncation are masked out (occluded surfaces),
-    then the weights are normalised per ray.
+    ``s`` is the raw field output (truncation units), as Co-SLAM, so the bell is sharp in metres.
+    Samples further than one truncation behind the first zero crossing (interpolated between
+    the two samples that bracket it) are masked out as occluded; the sample just behind the
+    crossing is always kept, so a sample spacing coarser than the truncation cannot leave only
+    free-space samples to share the weight. Weights are normalised per ray.
     """
     weights = torch.sigmoid(sdf / truncation) * torch.sigmoid(-sdf / truncation)
     crossing = (sdf[:, 1:] * sdf[:, :-1]) < 0
-    has_crossing = crossing.any(dim=-1)
-    first = torch.argmax(crossing.to(torch.uint8), dim=-1)
-    z_first = torch.gather(z_vals, 1, first[:, None])
-    z_first = torch.where(has_crossing[:, None], z_first, z_vals[:, -1:])
-    weights = weights * (z_vals < z_first + truncation).to(weights.dtype)
+    has_crossing = crossing.any(dim=-1, keepdim=True)
+    first = torch.argmax(crossing.to(torch.uint8), dim=-1, keepdim=True)
+    s0, s1 = torch.gather(sdf, 1, first), torch.gather(sdf, 1, first + 1)
+    z0, z1 = torch.gather(z_vals, 1, first), torch.gather(z_vals, 1, first + 1)
+    z_cross = z0 + (z1 - z0) * s0 / (s0 - s1).where(s0 != s1, torch.ones_like(s0))
+    index = torch.arange(sdf.shape[1], device=sdf.device)
+    keep = (z_vals < z_cross + truncation) | (index <= first + 1) | ~has_crossing
+    weights = weights * keep.to(weights.dtype)
     return weights / (weights.sum(dim=-1, keepdim=True) + 1e-8)
 
 

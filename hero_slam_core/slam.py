@@ -192,6 +192,8 @@ class Slam:
         # The motion model always continues from the newest estimate (a stale seed would make
         # one bad frame unrecoverable); a lost frame only stays out of the map.
         self._remember(device_frame, result.pose)
+        if result.state == "lost":
+            self._before_last_pose = None  # no velocity from a lost frame: it would compound the error
         map_ms = 0.0
         if is_keyframe or run_mapping:
             if is_keyframe:

@@ -92,8 +92,20 @@ def test_weights_cut_after_first_crossing():
     sdf = torch.tensor([[1.0, 1.0, 0.5, -0.5, -1.0, -1.0, 0.5, -0.5, -1.0]])
     w = sdf_to_weights(sdf, z, truncation=1.0)
     assert torch.allclose(w.sum(), torch.tensor(1.0))
-    assert torch.all(w[0, 4:] == 0)  # everything past z_first + truncation (1.0 + 1.0) is masked
+    # Crossing interpolated at z = 1.25: samples up to 2.25 stay, everything behind is occluded.
+    assert torch.all(w[0, :5] > 0) and torch.all(w[0, 5:] == 0)
     assert w[0, 2] == pytest.approx(w[0, 3].item())  # symmetric around the crossing
+
+
+def test_sample_behind_crossing_kept_with_coarse_spacing():
+    # Spacing (0.1) coarser than the truncation (0.05): the first negative sample must survive,
+    # otherwise only free-space samples would share the normalised weight.
+    z = torch.tensor([[1.8, 1.9, 2.0, 2.1, 2.2]])
+    sdf = torch.tensor([[1.0, 1.0, 0.4, -0.6, -1.0]])
+    w = sdf_to_weights(sdf, z, truncation=0.05)
+    depth = (w * z).sum()
+    assert 2.0 <= depth.item() <= 2.1
+    assert w[0, 0] < 1e-4 and w[0, 4] == 0
 
 
 def test_losses_vanish_for_the_true_scene_and_grow_when_wrong():

@@ -98,6 +98,9 @@ class HashGrid(nn.Module):
         self.n_dense = sum(self.level_is_dense)  # resolutions only grow, so dense levels come first
 
         self.params = nn.Parameter(torch.empty(self.n_entries * features_per_level))
+        # While frozen, gradients flow to the input points only (pose tracking): the backward
+        # then skips the table gradient, the most expensive part of the step.
+        self.frozen = False
         nn.init.uniform_(self.params, -INIT_RANGE, INIT_RANGE)
         self._register_index_buffers(hashmap_size)
 
@@ -139,7 +142,8 @@ class HashGrid(nn.Module):
         """Encode points (N, 3) in [0,1]^3 to features (N, n_levels * features_per_level)."""
         if x.dim() != 2 or x.shape[1] != 3:
             raise ValueError(f"HashGrid expects points of shape (N, 3), got {tuple(x.shape)}")
-        return _HashGridFunction.apply(x.to(self.params.dtype), self.params, self)
+        params = self.params.detach() if self.frozen else self.params
+        return _HashGridFunction.apply(x.to(self.params.dtype), params, self)
 
     def corner_indices(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat table entries of every level's 8 corners (8, L, N) and per-axis weights (3, 2, L, N).

@@ -6,6 +6,8 @@ by hand and the mesher, renderer and trainer all agree on the mapping to [0,1]^3
 
 from __future__ import annotations
 
+import contextlib
+
 from collections.abc import Iterator
 
 import numpy as np
@@ -77,9 +79,19 @@ class SceneField(nn.Module):
         self.colour = bias_free_mlp(self.oneblob.output_dim + cfg.geo_feat_dim, cfg.hidden_dim, 3, cfg.n_layers)
 
     def normalise(self, points_world: torch.Tensor) -> torch.Tensor:
-        """World metres -> [0,1]^3 of the bounds; points outside are clamped onto the box."""
+        """World metres -> [0,1]^3 of the bounds; points outside (or non-finite) land on the box."""
         lo, hi = self.bounds[:, 0], self.bounds[:, 1]
-        return ((points_world.to(lo.dtype) - lo) / (hi - lo)).clamp(0.0, 1.0)
+        unit = (points_world.to(lo.dtype) - lo) / (hi - lo)
+        return torch.nan_to_num(unit, nan=0.0, posinf=1.0, neginf=0.0).clamp(0.0, 1.0)
+
+    @contextlib.contextmanager
+    def frozen_grid(self):
+        """Within the block the grid table gets no gradient (tracking needs only point gradients)."""
+        previous, self.grid.frozen = self.grid.frozen, True
+        try:
+            yield self
+        finally:
+            self.grid.frozen = previous
 
     def _geometry(self, points_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.normalise(points_world)

@@ -79,6 +79,8 @@ class RenderingTerm(TrackingTerm):
 
     def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         origins, dirs = rays_from_directions(self._dirs, pose)
-        out = render_rays(self.field(), origins, dirs, self._depth, self.render, perturb=False)
+        field = self.field()
+        with field.frozen_grid():
+            out = render_rays(field, origins, dirs, self._depth, self.render, perturb=False)
         terms = rendering_losses(out, self._rgb, self._depth, self.render.truncation, self.weights)
         return {key: value for key, value in terms.items() if key != "total"}
