@@ -174,13 +174,11 @@ class Slam:
                                timings_ms={"map_ms": self.timings["map_ms"][-1]})
 
         start = time.perf_counter()
-        guess = (
-            constant_velocity_guess(self._last_pose, self._before_last_pose)
-            if self.cfg.tracking.constant_velocity
-            else self._last_pose.clone()
-        )
+        candidates = [self._last_pose.clone()]
+        if self.cfg.tracking.constant_velocity and self._before_last_pose is not None:
+            candidates.insert(0, constant_velocity_guess(self._last_pose, self._before_last_pose))
         context = TrackingContext(previous=self._last_frame, previous_pose=self._last_pose)
-        result = self.tracker.track(device_frame, guess, context)
+        result = self.tracker.track(device_frame, candidates, context)
         track_ms = 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
 

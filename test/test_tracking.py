@@ -1,5 +1,6 @@
 """Tracker: the rendering term pulls a perturbed pose back to the truth on an analytic room."""
 
+import contextlib
 import threading
 
 import numpy as np
@@ -28,6 +29,9 @@ def room_color(points):
 
 class AnalyticRoom(torch.nn.Module):
     """Inside of a box: SDF = distance to the nearest wall (positive inside), textured walls."""
+
+    def frozen_grid(self):
+        return contextlib.nullcontext()  # nothing to freeze in an analytic scene
 
     def forward(self, points):
         dist = torch.minimum(points - ROOM_LO, ROOM_HI - points).min(dim=-1).values
@@ -73,7 +77,7 @@ def pose_error(a, b):
 def test_rendering_term_reduces_pose_error():
     start = update_pose(TRUE_POSE, torch.tensor([0.01, -0.015, 0.01]), torch.tensor([0.03, -0.02, 0.025]))
     before = pose_error(start, TRUE_POSE)
-    result = make_tracker().track(frame_at(TRUE_POSE), start, TrackingContext())
+    result = make_tracker().track(frame_at(TRUE_POSE), [start], TrackingContext())
     after = pose_error(result.pose, TRUE_POSE)
     assert before[0] > 0.04
     assert after[0] < 0.3 * before[0], (before, after)
@@ -84,8 +88,14 @@ def test_rendering_term_reduces_pose_error():
 
 def test_best_loss_pose_is_kept():
     tracker = make_tracker(iterations=1)
-    result = tracker.track(frame_at(TRUE_POSE), TRUE_POSE.clone(), TrackingContext())
+    result = tracker.track(frame_at(TRUE_POSE), [TRUE_POSE.clone()], TrackingContext())
     # One iteration: the only evaluated pose is the initial one, which is the truth.
+    assert torch.allclose(result.pose, TRUE_POSE)
+
+
+def test_lowest_loss_candidate_is_the_starting_point():
+    far = update_pose(TRUE_POSE, torch.zeros(3), torch.tensor([0.3, 0.0, 0.0]))
+    result = make_tracker(iterations=1).track(frame_at(TRUE_POSE), [far, TRUE_POSE.clone()], TrackingContext())
     assert torch.allclose(result.pose, TRUE_POSE)
 
 

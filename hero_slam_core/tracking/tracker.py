@@ -44,10 +44,19 @@ class Tracker:
         self.lock = lock
         self.quality = TrackingQuality(cfg)
 
-    def track(self, frame: DeviceFrame, initial_pose: torch.Tensor, context: TrackingContext) -> TrackingResult:
+    def _loss_at(self, active: list[TrackingTerm], pose: torch.Tensor) -> float:
+        with self.lock, torch.no_grad():
+            return float(sum(sum(term.losses(pose).values()) for term in active))
+
+    def track(self, frame: DeviceFrame, candidates: list[torch.Tensor], context: TrackingContext) -> TrackingResult:
+        """Optimise from the lowest-loss candidate initial pose (motion-model guesses, and later
+        feature-based estimates); several candidates make one bad guess harmless."""
         active = [term for term in self.terms if term.prepare(frame, context)]
         if not active:
-            return TrackingResult(pose=initial_pose.clone(), loss=float("inf"), state="lost", quality=0.0)
+            return TrackingResult(pose=candidates[0].clone(), loss=float("inf"), state="lost", quality=0.0)
+        initial_pose = candidates[0]
+        if len(candidates) > 1:
+            initial_pose = min(candidates, key=lambda pose: self._loss_at(active, pose))
         device = initial_pose.device
         rot = torch.zeros(3, device=device, requires_grad=True)
         trans = torch.zeros(3, device=device, requires_grad=True)
