@@ -129,6 +129,22 @@ def update_pose(pose: torch.Tensor, rotation_delta: torch.Tensor, translation_de
     return compose_rt(rotation, pose[..., :3, 3] + translation_delta)
 
 
+def orthonormalise(pose: torch.Tensor) -> torch.Tensor:
+    """Project a pose's rotation block onto SO(3) (nearest rotation, via SVD).
+
+    Composing float32 poses frame after frame (motion-model guesses) lets rounding errors
+    compound; an inverse by transpose then amplifies them, so chained poses are re-projected.
+    """
+    u, _, vh = torch.linalg.svd(pose[..., :3, :3])
+    rotation = u @ vh
+    flip = torch.linalg.det(rotation) < 0
+    if flip.any():
+        u = u.clone()
+        u[..., :, 2] = torch.where(flip[..., None], -u[..., :, 2], u[..., :, 2])
+        rotation = u @ vh
+    return compose_rt(rotation, pose[..., :3, 3])
+
+
 def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     """Inverse of a rigid transform (..., 4, 4)."""
     rt = pose[..., :3, :3].transpose(-1, -2)

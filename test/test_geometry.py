@@ -18,6 +18,7 @@ from hero_slam_core.geometry import (
     se3_log,
     so3_exp,
     so3_log,
+    orthonormalise,
     update_pose,
 )
 
@@ -134,3 +135,14 @@ def test_undistort_moves_pixels_where_opencv_says():
     assert len(xs) >= 1
     assert abs(xs.mean() - undist[0]) < 1.5 and abs(ys.mean() - undist[1]) < 1.5
     assert set(np.unique(out_depth)) <= {0.0, 2.0}  # nearest-neighbour: depth never blends
+
+
+def test_orthonormalise_repairs_drifted_rotation():
+    pose = pose_from_params(torch.tensor([0.3, -0.2, 0.1, 1.0, 2.0, 3.0]))
+    drifted = pose.clone()
+    drifted[:3, :3] = drifted[:3, :3] * 1.01 + 0.005
+    fixed = orthonormalise(drifted)
+    assert torch.allclose(fixed[:3, :3] @ fixed[:3, :3].T, torch.eye(3), atol=1e-12)
+    assert torch.linalg.det(fixed[:3, :3]) > 0
+    assert torch.allclose(fixed[:3, 3], pose[:3, 3])
+    assert torch.allclose(fixed[:3, :3], pose[:3, :3], atol=0.01)

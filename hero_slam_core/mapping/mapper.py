@@ -8,7 +8,7 @@ import torch
 
 from ..config import SlamConfig
 from ..frames import DeviceFrame, sample_pixels
-from ..geometry import pixel_directions, update_pose
+from ..geometry import orthonormalise, pixel_directions, update_pose
 from ..keyframes import KeyframeDatabase
 from ..losses import rendering_losses
 from ..rendering import rays_from_directions, render_rays
@@ -113,5 +113,5 @@ class Mapper:
                 pose_optimiser.zero_grad(set_to_none=True)
         if optimise_poses:
             with torch.no_grad():
-                self.keyframes.set_poses(update_pose(base_poses, rot * gauge, trans * gauge))
+                self.keyframes.set_poses(orthonormalise(update_pose(base_poses, rot * gauge, trans * gauge)))
         return loss

@@ -9,7 +9,7 @@ import torch
 
 from ..config import TrackingConfig
 from ..frames import DeviceFrame
-from ..geometry import invert_pose, update_pose
+from ..geometry import invert_pose, orthonormalise, update_pose
 from .quality import TrackingQuality
 from .terms import TrackingContext, TrackingTerm
 
@@ -30,7 +30,7 @@ def constant_velocity_guess(previous: torch.Tensor, before_previous: torch.Tenso
     """T_t = T_{t-1} T_{t-2}^-1 T_{t-1}: repeat the last motion (or stand still at the start)."""
     if before_previous is None:
         return previous.clone()
-    return previous @ invert_pose(before_previous) @ previous
+    return orthonormalise(previous @ invert_pose(before_previous) @ previous)
 
 
 class Tracker:
@@ -83,6 +83,6 @@ class Tracker:
                 best_pose = update_pose(initial_pose, rot, trans)
         state, quality = self.quality.assess(best_loss, frame.valid_fraction)
         return TrackingResult(
-            pose=best_pose, loss=best_loss, state=state, quality=quality, terms=best_terms,
+            pose=orthonormalise(best_pose), loss=best_loss, state=state, quality=quality, terms=best_terms,
             iterations=self.cfg.iterations,
         )
