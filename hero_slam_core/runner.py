@@ -146,9 +146,11 @@ def _timing_summary(slam: Slam, elapsed: float, mesh_s: float) -> dict:
         return {"count": len(arr), "mean_ms": float(arr.mean()), "median_ms": float(np.median(arr)),
                 "total_s": float(arr.sum() / 1000)}
 
+    mapping = slam.timings["map_ms"]
     return {
         "total_s": elapsed,
+        "initialisation_s": mapping[0] / 1000 if mapping else 0.0,
         "tracking": stats(slam.timings["track_ms"]),
-        "mapping": stats(slam.timings["map_ms"]),
+        "mapping": stats(mapping[1:]),
         "mesh_extraction_s": mesh_s,
     }
