@@ -21,7 +21,6 @@ import yaml
 from .errors import ConfigError
 
 
-
 def shipped_config_dir() -> Path:
     """Folder of the shipped YAML files: the checkout's ``config/`` or the installed share copy."""
     checkout = Path(__file__).resolve().parent.parent / "config"

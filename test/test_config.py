@@ -2,7 +2,12 @@
 
 import pytest
 
-from hero_slam_core.config import SlamConfig, config_path, load_config, shipped_config_dir
+from hero_slam_core.config import (
+    SlamConfig,
+    config_path,
+    load_config,
+    shipped_config_dir,
+)
 from hero_slam_core.errors import ConfigError
 
 SHIPPED = ["tum", "replica", "scannet", "synthetic", "cpu"]

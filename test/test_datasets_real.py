@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from realdata import real_data
 
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.replica import ReplicaSequence
@@ -23,7 +23,6 @@ from hero_slam_core.datasets.tum import FREIBURG_CAMERAS, TumSequence
 from hero_slam_core.errors import DatasetError, UserError
 from hero_slam_core.geometry import PinholeCamera
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 FR1 = FREIBURG_CAMERAS[1]
 
 # Frame (fixture case, role) -> (rgb timestamp from the fixture README, depth timestamp).
@@ -41,13 +40,7 @@ LIST_HEADER = "# color images\n# file: 'rgbd_dataset_freiburg1_xyz.bag'\ntimesta
 
 @pytest.fixture(scope="module")
 def real() -> Path:
-    """The real-data folder; skipped when absent, except on CI (CI=true) where that fails."""
-    if not REAL.is_dir():
-        message = f"real RGB-D fixtures not found at {REAL}"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message)
-        pytest.skip(message)
-    return REAL
+    return real_data()
 
 
 # ---------------------------------------------------------------- independent maths for checks

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import time
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from realdata import real_data
 from scipy.spatial.transform import Rotation
 
 from hero_slam_core.errors import UserError
@@ -28,18 +28,6 @@ from hero_slam_core.evaluation import (
 from hero_slam_core.evaluation.plot import _view_axes
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_tum_trajectory
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-
-
-def real_data(relative: str) -> Path:
-    """Path of a real fixture; skip when absent, except on CI where absence is a failure."""
-    path = REAL / relative
-    if not path.exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"real-data fixture {path} is missing on CI")
-        pytest.skip(f"real-data fixture {path} not available")
-    return path
 
 
 def helix_poses(stamps: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ from hero_slam_core.geometry import (
     PinholeCamera,
     backproject,
     invert_pose,
+    orthonormalise,
     params_from_pose,
     pose_from_params,
     project,
@@ -18,10 +19,8 @@ from hero_slam_core.geometry import (
     se3_log,
     so3_exp,
     so3_log,
-    orthonormalise,
     update_pose,
 )
-
 
 
 @pytest.fixture(autouse=True)

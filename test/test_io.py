@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from realdata import real_data
 from scipy.spatial.transform import Rotation
 
 from hero_slam_core.errors import UserError
@@ -22,18 +22,6 @@ from hero_slam_core.io import (
     write_text_atomic,
     write_tum_trajectory,
 )
-
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-
-
-def real_data(relative: str) -> Path:
-    """Path of a real fixture; skip when absent, except on CI where absence is a failure."""
-    path = REAL / relative
-    if not path.exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"real-data fixture {path} is missing on CI")
-        pytest.skip(f"real-data fixture {path} not available")
-    return path
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:

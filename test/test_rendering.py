@@ -8,7 +8,12 @@ import torch
 from hero_slam_core.config import LossWeights, RenderConfig
 from hero_slam_core.geometry import PinholeCamera, pose_from_params
 from hero_slam_core.losses import rendering_losses
-from hero_slam_core.rendering import rays_from_pixels, render_rays, sample_depths, sdf_to_weights
+from hero_slam_core.rendering import (
+    rays_from_pixels,
+    render_rays,
+    sample_depths,
+    sdf_to_weights,
+)
 
 
 class SlabField(torch.nn.Module):

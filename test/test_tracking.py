@@ -9,7 +9,12 @@ import torch
 
 from hero_slam_core.config import LossWeights, RenderConfig, TrackingConfig
 from hero_slam_core.frames import DeviceFrame
-from hero_slam_core.geometry import PinholeCamera, pixel_directions, pose_from_params, update_pose
+from hero_slam_core.geometry import (
+    PinholeCamera,
+    pixel_directions,
+    pose_from_params,
+    update_pose,
+)
 from hero_slam_core.tracking.quality import TrackingQuality
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker, constant_velocity_guess

@@ -27,7 +27,14 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .synthetic_scene import Scene, View, distance_to_surfaces, make_scene, render_view, scene_mesh
+from .synthetic_scene import (
+    Scene,
+    View,
+    distance_to_surfaces,
+    make_scene,
+    render_view,
+    scene_mesh,
+)
 from .tum import DEPTH_SCALE, TumSequence
 
 log = logging.getLogger(__name__)

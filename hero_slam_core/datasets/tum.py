@@ -18,8 +18,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import DatasetError
 from ..evaluation.trajectory import associate
-from ..io.trajectory_file import read_tum_trajectory
 from ..geometry import PinholeCamera
+from ..io.trajectory_file import read_tum_trajectory
 from .base import Frame, RGBDSequence, read_color, read_depth
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,12 @@
 """Benchmark metrics (TUM ATE/RPE, mesh accuracy/completion, depth L1) and report plots."""
 
-from .mesh_metrics import MeshMetrics, depth_l1, mesh_metrics, sample_surface, visible_mask
+from .mesh_metrics import (
+    MeshMetrics,
+    depth_l1,
+    mesh_metrics,
+    sample_surface,
+    visible_mask,
+)
 from .plot import plot_trajectories
 from .trajectory import (
     FAILED_ATE_M,

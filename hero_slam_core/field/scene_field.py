@@ -7,7 +7,6 @@ by hand and the mesher, renderer and trainer all agree on the mapping to [0,1]^3
 from __future__ import annotations
 
 import contextlib
-
 from collections.abc import Iterator
 
 import numpy as np
