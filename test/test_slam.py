@@ -1,0 +1,104 @@
+"""The Slam system and the offline runner on a tiny synthetic room: skipping, threading, Ctrl-C."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from hero_slam_core.config import config_path, load_config
+from hero_slam_core.datasets import open_dataset
+from hero_slam_core.datasets.base import Frame
+from hero_slam_core.datasets.synthetic import generate_sequence
+from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.runner import run_sequence
+from hero_slam_core.slam import Slam
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = generate_sequence(tmp_path_factory.mktemp("tiny") / "room", n_frames=12, width=80, height=60, seed=3)
+    return open_dataset("synthetic", root)
+
+
+def quick_config(**mapping):
+    cfg = load_config([config_path("synthetic"), config_path("cpu")], {"device": "cpu"})
+    cfg.mapping.first_frame_iterations = 20
+    cfg.mapping.iterations = 2
+    cfg.tracking.iterations = 2
+    for key, value in mapping.items():
+        setattr(cfg.mapping, key, value)
+    return cfg
+
+
+def test_empty_depth_frame_is_skipped_with_warning_and_next_frame_processed(tiny, caplog):
+    slam = Slam(quick_config(), tiny.camera, bounds=tiny.scene_bounds)
+    first = tiny[0]
+    assert slam.process(first, initial_pose=first.gt_pose).state == "init"
+    good = tiny[1]
+    empty = Frame(good.index, good.timestamp, good.color, np.zeros_like(good.depth), good.camera)
+    with caplog.at_level(logging.WARNING):
+        result = slam.process(empty)
+    assert result.state == "skipped" and "valid depth" in caplog.text and str(good.index) in caplog.text
+    nan_depth = good.depth.copy()
+    nan_depth[0, 0] = np.nan
+    assert slam.process(Frame(good.index, good.timestamp, good.color, nan_depth, good.camera)).state == "skipped"
+    assert slam.process(good).state in ("ok", "weak")
+    stamps, _ = slam.trajectory()
+    assert len(stamps) == 2  # skipped frames leave no trajectory line
+
+
+def test_background_mapping_matches_frame_count_and_keyframes(tiny):
+    slam = Slam(quick_config(background=True), tiny.camera, bounds=tiny.scene_bounds)
+    for i in range(len(tiny)):
+        frame = tiny[i]
+        slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
+    slam.finish()
+    stamps, poses = slam.trajectory()
+    assert np.allclose(stamps, tiny.timestamps)
+    assert len(slam.keyframes) == 3  # frames 0, 5, 10
+    assert np.all(np.isfinite(poses))
+    assert slam.mapper.iterations_run == 20 + 2 * 2  # first-frame fit + two bundle adjustments
+
+
+def test_keyframe_poses_reach_the_trajectory(tiny):
+    slam = Slam(quick_config(), tiny.camera, bounds=tiny.scene_bounds)
+    for i in range(6):
+        frame = tiny[i]
+        slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
+    stamps, before = slam.trajectory()
+    moved = slam.keyframes.poses.clone()
+    moved[1, 0, 3] += 0.1  # as if bundle adjustment moved keyframe 1 (frame 5) by 10 cm
+    slam.keyframes.set_poses(moved)
+    slam._snapshot_keyframes()
+    _, after = slam.trajectory()
+    assert np.allclose(after[:5], before[:5]) and after[5, 0, 3] == pytest.approx(before[5, 0, 3] + 0.1, abs=1e-5)
+
+
+class InterruptingSequence:
+    """A real sequence whose 5th frame read is interrupted, as Ctrl-C would."""
+
+    def __init__(self, seq):
+        self.seq = seq
+
+    def __getattr__(self, name):
+        return getattr(self.seq, name)
+
+    def __len__(self):
+        return len(self.seq)
+
+    def __getitem__(self, i):
+        if i == 5:
+            raise KeyboardInterrupt
+        return self.seq[i]
+
+
+def test_interrupted_run_still_writes_outputs(tiny, tmp_path):
+    summary = run_sequence(InterruptingSequence(tiny), quick_config(), tmp_path, bounds=tiny.scene_bounds,
+                           progress=False)
+    assert summary.interrupted and summary.frames == 5
+    stamps, _ = read_tum_trajectory(tmp_path / "trajectory.txt")
+    assert np.allclose(stamps, tiny.timestamps[:5])
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and metrics["frames"] == 5
+    assert metrics["ate_rmse_cm"] is not None
