@@ -80,7 +80,8 @@ def main() -> None:
                         visibility=lambda p: visible_mask(p, poses, seq.camera, depths, tolerance=0.05))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print("\nend to end, cpu profile (as `hero-slam demo`):")
-    print(f"  fps including first-frame initialisation: {len(seq) / wall:.2f}  ({wall:.1f} s wall, mesh included)")
+    print(f"  fps of the run (metrics.json, first-frame fit included): {summary.fps:.2f}")
+    print(f"  fps of the wall time, writing the mesh and outputs too:  {len(seq) / wall:.2f}  ({wall:.1f} s)")
     print(f"  fps after initialisation (track + map):    {1 / steady:.2f}")
     print(f"  tracking per frame: median {timings['tracking']['median_ms']:.0f} ms; "
           f"mapping per call: median {timings['mapping']['median_ms']:.0f} ms")

@@ -10,7 +10,7 @@ tracking:
   n_pixels: 256
 mapping:
   iterations: 10
-  first_frame_iterations: 200
+  first_frame_iterations: 60
   n_rays: 768
   current_frame_rays: 64
   smooth_points: 8

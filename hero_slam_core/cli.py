@@ -71,12 +71,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, **selection) -> int:
     from .runner import run_sequence
+    from .slam import resolve_device
 
     cfg = build_config(dataset, args.config, args.device, args.full_budget)
     sequence = open_dataset(dataset, path, **selection)
     bounds = getattr(sequence, "scene_bounds", None) if not cfg.scene.bounds else None
     log.info("%s: %d frames, camera %dx%d, device %s", path, len(sequence), sequence.camera.width,
-             sequence.camera.height, cfg.device)
+             sequence.camera.height, resolve_device(cfg.device))
     summary = run_sequence(sequence, cfg, out, bounds=bounds, progress=not args.quiet)
     ate_text = f"ATE RMSE: {summary.ate_rmse_cm:.3f} cm" if summary.ate_rmse_cm is not None else "no ground truth"
     print(f"{summary.frames} frames at {summary.fps:.2f} fps; {ate_text}; outputs in {summary.out_dir}")
