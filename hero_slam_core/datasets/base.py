@@ -109,6 +109,46 @@ class RGBDSequence(abc.ABC):
             yield self.load(i)
 
 
+@dataclass(frozen=True)
+class NumberedEntry:
+    """One frame of a dataset whose frames are numbered images, each with a pose."""
+
+    number: int
+    color_path: Path
+    depth_path: Path
+    pose: np.ndarray
+
+
+class NumberedSequence(RGBDSequence):
+    """Replica- and ScanNet-style sequences: numbered frames at a fixed rate, ground truth for all.
+
+    Subclasses fill ``_entries`` (selected, in order) and implement :meth:`read_images`.
+    """
+
+    fps: float = 30.0
+    _entries: list[NumberedEntry]
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.array([e.number / self.fps for e in self._entries], dtype=np.float64)
+
+    @property
+    def gt_poses(self) -> np.ndarray:
+        return np.stack([e.pose for e in self._entries])
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    @abc.abstractmethod
+    def read_images(self, entry: NumberedEntry) -> tuple[np.ndarray, np.ndarray]:
+        """Colour and depth (metres) of ``entry`` at the sequence camera's size."""
+
+    def load(self, i: int) -> Frame:
+        entry = self._entries[i]
+        color, depth = self.read_images(entry)
+        return Frame(i, entry.number / self.fps, color, depth, self.camera, entry.pose.copy())
+
+
 def read_color(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Colour image -> float32 RGB in [0, 1], optionally checked to be ``expected_size`` = (w, h)."""
     if not Path(path).is_file():

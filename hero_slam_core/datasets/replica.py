@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .base import Frame, RGBDSequence, read_color, read_depth
+from .base import NumberedEntry, NumberedSequence, read_color, read_depth
 
 REPLICA_CAMERA = PinholeCamera(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_DEPTH_SCALE = 6553.5  # png value / 6553.5 = metres
@@ -58,20 +57,14 @@ def read_traj(path: Path) -> np.ndarray:
     return rows.reshape(-1, 4, 4)
 
 
-@dataclass(frozen=True)
-class _ReplicaEntry:
-    number: int
-    color_path: Path
-    depth_path: Path
-    pose: np.ndarray
-
-
-class ReplicaSequence(RGBDSequence):
+class ReplicaSequence(NumberedSequence):
     """A NICE-SLAM Replica scene folder; frames are the ``frame*.jpg`` images present.
 
     Intrinsics and depth scale come from ``cam_params.json`` in the folder or one level up
     (where the NICE-SLAM download keeps it), else the standard Replica values.
     """
+
+    fps = REPLICA_FPS
 
     def __init__(self, root: Path, start: int = 0, end: int | None = None, interval: int = 1):
         super().__init__(root, start, end, interval)
@@ -94,28 +87,16 @@ class ReplicaSequence(RGBDSequence):
                 f"{self.root / 'traj.txt'} has {len(poses)} poses but {results} has frames up to "
                 f"number {frames[-1][0]}"
             )
-        self._entries: list[_ReplicaEntry] = self.select([
-            _ReplicaEntry(number, results / f"frame{digits}.jpg", results / f"depth{digits}.png", poses[number])
+        self._entries: list[NumberedEntry] = self.select([
+            NumberedEntry(number, results / f"frame{digits}.jpg", results / f"depth{digits}.png", poses[number])
             for number, digits in frames
         ])
         for entry in self._entries:
             if not entry.depth_path.is_file():
                 raise DatasetError(f"depth image not found: {entry.depth_path}")
 
-    @property
-    def timestamps(self) -> np.ndarray:
-        return np.array([e.number / REPLICA_FPS for e in self._entries], dtype=np.float64)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return np.stack([e.pose for e in self._entries])
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def load(self, i: int) -> Frame:
-        entry = self._entries[i]
+    def read_images(self, entry: NumberedEntry) -> tuple[np.ndarray, np.ndarray]:
         size = (self.camera.width, self.camera.height)
         color = read_color(entry.color_path, size)
         depth = read_depth(entry.depth_path, self.depth_scale, size)
-        return Frame(i, entry.number / REPLICA_FPS, color, depth, self.camera, entry.pose.copy())
+        return color, depth

@@ -8,7 +8,6 @@ tracked pose failed (``-inf`` entries) are left out, since they have no ground t
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,7 +15,7 @@ import numpy as np
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .base import Frame, RGBDSequence, read_color, read_depth
+from .base import NumberedEntry, NumberedSequence, read_color, read_depth
 
 log = logging.getLogger(__name__)
 
@@ -49,16 +48,10 @@ def _color_images(folder: Path) -> dict[int, Path]:
     return images
 
 
-@dataclass(frozen=True)
-class _ScanNetEntry:
-    number: int
-    color_path: Path
-    depth_path: Path
-    pose: np.ndarray
-
-
-class ScanNetSequence(RGBDSequence):
+class ScanNetSequence(NumberedSequence):
     """A ScanNet scene folder exported by the ScanNet ``SensReader`` (or in its layout)."""
+
+    fps = SCANNET_FPS
 
     def __init__(self, root: Path, start: int = 0, end: int | None = None, interval: int = 1):
         super().__init__(root, start, end, interval)
@@ -75,13 +68,13 @@ class ScanNetSequence(RGBDSequence):
             if not np.isfinite(pose).all():
                 skipped.append(number)
                 continue
-            entries.append(_ScanNetEntry(number, images[number], self.root / "depth" / f"{number}.png", pose))
+            entries.append(NumberedEntry(number, images[number], self.root / "depth" / f"{number}.png", pose))
         if skipped:
             log.warning("%s: skipping %d frames with invalid (non-finite) poses: %s%s", self.root,
                         len(skipped), ", ".join(map(str, skipped[:10])), " ..." if len(skipped) > 10 else "")
         if not entries:
             raise DatasetError(f"{self.root}: every frame has an invalid pose")
-        self._entries: list[_ScanNetEntry] = self.select(entries)
+        self._entries: list[NumberedEntry] = self.select(entries)
         for entry in self._entries:
             if not entry.depth_path.is_file():
                 raise DatasetError(f"depth image not found: {entry.depth_path}")
@@ -97,22 +90,10 @@ class ScanNetSequence(RGBDSequence):
         except UserError as error:
             raise DatasetError(f"{path}: {error}") from None
 
-    @property
-    def timestamps(self) -> np.ndarray:
-        return np.array([e.number / SCANNET_FPS for e in self._entries], dtype=np.float64)
-
-    @property
-    def gt_poses(self) -> np.ndarray:
-        return np.stack([e.pose for e in self._entries])
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def load(self, i: int) -> Frame:
-        entry = self._entries[i]
+    def read_images(self, entry: NumberedEntry) -> tuple[np.ndarray, np.ndarray]:
         size = (self.camera.width, self.camera.height)
         depth = read_depth(entry.depth_path, SCANNET_DEPTH_SCALE, size)
         color = read_color(entry.color_path)
         if (color.shape[1], color.shape[0]) != size:
             color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
-        return Frame(i, entry.number / SCANNET_FPS, color, depth, self.camera, entry.pose.copy())
+        return color, depth
