@@ -24,7 +24,7 @@ def bounds_from_frames(frames: list[Frame], poses: list[np.ndarray], margin: flo
     A robust percentile box ignores stray far points; the margin leaves room for what the
     camera will see next, and points outside the box are clamped by the field anyway.
     """
-    clouds = []
+    clouds, centres = [], np.stack([pose[:3, 3] for pose in poses])
     for frame, pose in zip(frames, poses):
         cam = frame.camera
         v, u = np.nonzero((frame.depth > 0) & (frame.depth < max_depth))
@@ -35,10 +35,9 @@ def bounds_from_frames(frames: list[Frame], poses: list[np.ndarray], margin: flo
         z = frame.depth[v, u]
         pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=-1)
         clouds.append(pts @ pose[:3, :3].T + pose[:3, 3])
-        clouds.append(pose[None, :3, 3])
     if not clouds:
         raise ConfigError("cannot estimate scene bounds: the first frames have no valid depth; set scene.bounds")
     cloud = np.concatenate(clouds)
-    lo = np.percentile(cloud, 0.5, axis=0) - margin
-    hi = np.percentile(cloud, 99.5, axis=0) + margin
+    lo = np.minimum(np.percentile(cloud, 0.5, axis=0), centres.min(axis=0)) - margin
+    hi = np.maximum(np.percentile(cloud, 99.5, axis=0), centres.max(axis=0)) + margin
     return np.stack([lo, hi], axis=1)
