@@ -151,17 +151,6 @@ def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     return compose_rt(rt, -(rt @ pose[..., :3, 3:])[..., 0])
 
 
-def transform_points(pose: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Apply a pose (4, 4) to points (..., 3)."""
-    return points @ pose[:3, :3].T + pose[:3, 3]
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """Rotation angle of a 3x3 matrix in degrees (for pose-error reports)."""
-    cos = (np.trace(rotation) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-
-
 @dataclass(frozen=True)
 class PinholeCamera:
     """Pinhole intrinsics with optional OpenCV distortion ``(k1, k2, p1, p2, k3)``."""

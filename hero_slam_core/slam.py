@@ -19,6 +19,7 @@ import torch
 
 from .config import SlamConfig
 from .datasets.base import Frame
+from .errors import ConfigError
 from .field import SceneField
 from .frames import DeviceFrame
 from .geometry import PinholeCamera
@@ -37,8 +38,6 @@ _MIN_VALID_DEPTH = 0.01  # frames with less valid depth than this share are skip
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` picks CUDA when present; an unavailable CUDA request is an error, not a silent CPU run."""
-    from .errors import ConfigError
-
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -265,12 +264,6 @@ class Slam:
         stamps = np.array([self._frames[i].timestamp for i in self._order])
         poses = np.stack([self._keyframe_poses[self._frames[i].reference] @ self._frames[i].relative for i in self._order])
         return stamps, poses
-
-    def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Timestamps and refined poses of the keyframes currently in the database."""
-        if self.keyframes is None or len(self.keyframes) == 0:
-            return np.zeros(0), np.zeros((0, 4, 4))
-        return np.array(self.keyframes.timestamps), self.keyframes.poses.cpu().numpy().astype(np.float64)
 
     def mesh(self, voxel: float | None = None):
         """Coloured triangle mesh of the current field (empty before initialisation)."""

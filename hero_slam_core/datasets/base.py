@@ -149,6 +149,16 @@ class NumberedSequence(RGBDSequence):
         return Frame(i, entry.number / self.fps, color, depth, self.camera, entry.pose.copy())
 
 
+def read_number_table(path: Path, what: str) -> np.ndarray:
+    """A whitespace-separated table of numbers as float64 (rows, columns), errors naming the file."""
+    if not Path(path).is_file():
+        raise DatasetError(f"{what} not found: {path}")
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as error:
+        raise DatasetError(f"{path}: not a table of numbers ({error})") from None
+
+
 def read_color(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Colour image -> float32 RGB in [0, 1], optionally checked to be ``expected_size`` = (w, h)."""
     if not Path(path).is_file():

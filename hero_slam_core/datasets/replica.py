@@ -14,7 +14,13 @@ import numpy as np
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .base import NumberedEntry, NumberedSequence, read_color, read_depth
+from .base import (
+    NumberedEntry,
+    NumberedSequence,
+    read_color,
+    read_depth,
+    read_number_table,
+)
 
 REPLICA_CAMERA = PinholeCamera(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_DEPTH_SCALE = 6553.5  # png value / 6553.5 = metres
@@ -46,12 +52,7 @@ def read_cam_params(path: Path) -> tuple[PinholeCamera, float]:
 
 def read_traj(path: Path) -> np.ndarray:
     """``traj.txt`` (16 numbers per line) -> camera-to-world poses (N, 4, 4)."""
-    if not path.is_file():
-        raise DatasetError(f"Replica trajectory not found: {path}")
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as error:
-        raise DatasetError(f"{path}: not a table of numbers ({error})") from None
+    rows = read_number_table(path, "Replica trajectory")
     if rows.shape[1] != 16 or not np.isfinite(rows).all():
         raise DatasetError(f"{path}: each line must hold 16 finite numbers (a row-major 4x4 pose)")
     return rows.reshape(-1, 4, 4)

@@ -15,7 +15,13 @@ import numpy as np
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
-from .base import NumberedEntry, NumberedSequence, read_color, read_depth
+from .base import (
+    NumberedEntry,
+    NumberedSequence,
+    read_color,
+    read_depth,
+    read_number_table,
+)
 
 log = logging.getLogger(__name__)
 
@@ -26,12 +32,7 @@ _COLOR_SUFFIXES = (".jpg", ".png")  # preference order when both exist
 
 def read_matrix(path: Path, shapes: tuple[tuple[int, int], ...]) -> np.ndarray:
     """A whitespace-separated numeric matrix file with one of the allowed ``shapes``."""
-    if not path.is_file():
-        raise DatasetError(f"matrix file not found: {path}")
-    try:
-        matrix = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as error:
-        raise DatasetError(f"{path}: not a matrix of numbers ({error})") from None
+    matrix = read_number_table(path, "matrix file")
     if matrix.shape not in shapes:
         allowed = " or ".join(f"{r}x{c}" for r, c in shapes)
         raise DatasetError(f"{path}: expected a {allowed} matrix, got {matrix.shape[0]}x{matrix.shape[1]}")
