@@ -157,8 +157,9 @@ class Slam:
         """Track one frame and update the map; ``initial_pose`` fixes the first frame's pose."""
         self._raise_worker_error()
         valid = float((frame.depth > 0).mean())
-        if valid < _MIN_VALID_DEPTH or not np.isfinite(frame.depth).all():
-            reason = "non-finite depth values" if not np.isfinite(frame.depth).all() else f"only {valid:.1%} valid depth"
+        finite = bool(np.isfinite(frame.depth).all())
+        if valid < _MIN_VALID_DEPTH or not finite:
+            reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"
             log.warning("frame %d (t=%.6f) skipped: %s", frame.index, frame.timestamp, reason)
             pose = self._last_pose.cpu().numpy() if self._last_pose is not None else np.eye(4)
             return FrameResult(frame.index, frame.timestamp, pose, "skipped", message=reason)
