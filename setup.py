@@ -39,9 +39,11 @@ setup(
             "hero-slam = hero_slam_core.cli:main",
             "hero-slam-tracker = hero_slam_ros.tracker:main",
             "hero-slam-mapper = hero_slam_ros.mapper:main",
+            "hero-slam-slam = hero_slam_ros.slam:main",
             # ROS executable names (`ros2 run hero_slam_ros tracker`).
             "tracker = hero_slam_ros.tracker:main",
             "mapper = hero_slam_ros.mapper:main",
+            "slam = hero_slam_ros.slam:main",
         ]
     },
 )

@@ -4,6 +4,9 @@ Used identically by the CLI and the ROS nodes. Tracking runs in the caller's thr
 runs inline or, with ``mapping.background``, in a worker thread that shares the field under a
 lock. Poses of non-keyframes are kept relative to the keyframe they were tracked against, so
 bundle adjustment's corrections reach the whole trajectory.
+
+A ``Slam`` is also a :class:`~.mapping.map_view.MapView`: the ``slam`` node's mapper publishes
+its mesh, cloud and map-to-odom correction from another thread while it tracks.
 """
 
 from __future__ import annotations
@@ -107,6 +110,8 @@ class Slam:
         )
         # Guards the field: tracker and mapper iterations never interleave their forward/backward.
         self.lock = threading.Lock()
+        self._poses_lock = threading.Lock()  # keyframe poses: written by tracking and mapping, read by viewers
+        self.generation = 0
         self.reset()
 
     # ----------------------------------------------------------------- lifecycle
@@ -115,38 +120,41 @@ class Slam:
         if getattr(self, "_worker", None) is not None:
             self.finish()
         torch.manual_seed(self.cfg.seed)
-        self.generator = torch.Generator().manual_seed(self.cfg.seed)
-        self.field: SceneField | None = None
-        self.keyframes: KeyframeDatabase | None = None
-        self.mapper: Mapper | None = None
-        self.tracker: Tracker | None = None
-        self._initialised = False
-        self._reference: PosedView | None = None
-        self.relocaliser = (
-            Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
-                        self.cfg.tracking.relocalisation_min_inliers)
-            if self.association is not None else None
-        )
-        self._frames: dict[int, _TrackedFrame] = {}
-        self._order: list[int] = []
-        self._keyframe_poses: dict[int, np.ndarray] = {}
-        self._last_pose: torch.Tensor | None = None
-        self._before_last_pose: torch.Tensor | None = None
-        self._since_keyframe = 0
-        self._since_map = 0
-        self._last_keyframe_id: int | None = None
-        self._queue: queue.Queue | None = None
-        self._worker: threading.Thread | None = None
-        self._worker_error: BaseException | None = None
-        self.timings: dict[str, list[float]] = {"track_ms": [], "map_ms": []}
-        self.relocalisations = 0
+        with self.lock, self._poses_lock:  # a viewer in another thread sees the old map or the new one
+            self.generation += 1
+            self.version = 0  # bumped whenever keyframes or their poses change
+            self.generator = torch.Generator().manual_seed(self.cfg.seed)
+            self.field: SceneField | None = None
+            self.keyframes: KeyframeDatabase | None = None
+            self.mapper: Mapper | None = None
+            self.tracker: Tracker | None = None
+            self._initialised = False
+            self._reference: PosedView | None = None
+            self.relocaliser = (
+                Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
+                            self.cfg.tracking.relocalisation_min_inliers)
+                if self.association is not None else None
+            )
+            self._frames: dict[int, _TrackedFrame] = {}
+            self._order: list[int] = []
+            self._keyframe_poses: dict[int, np.ndarray] = {}  # refined by bundle adjustment
+            self._tracked_keyframe_poses: dict[int, np.ndarray] = {}  # as tracked
+            self._last_pose: torch.Tensor | None = None
+            self._before_last_pose: torch.Tensor | None = None
+            self._since_keyframe = 0
+            self._since_map = 0
+            self._last_keyframe_id: int | None = None
+            self._queue: queue.Queue | None = None
+            self._worker: threading.Thread | None = None
+            self._worker_error: BaseException | None = None
+            self.timings: dict[str, list[float]] = {"track_ms": [], "map_ms": []}
+            self.relocalisations = 0
 
     @property
     def initialised(self) -> bool:
         return self._initialised
 
     def _initialise(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
-        self._initialised = True
         self.keyframes = KeyframeDatabase(self.cfg.keyframes, self.camera, self.device, seed=self.cfg.seed)
         terms: list[TrackingTerm] = []
         if self.association is not None:
@@ -160,6 +168,7 @@ class Slam:
         self.tracker = Tracker(self.cfg.tracking, [*terms, *self.extra_terms], self.lock)
         self.keyframes.add(frame, pose)
         self._snapshot_keyframes()
+        self._initialised = True  # last: a viewer in another thread sees a complete first map
 
     def _initialise_field(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
         start = time.perf_counter()
@@ -297,16 +306,18 @@ class Slam:
     def _record(self, frame_id: int, timestamp: float, pose: torch.Tensor, keyframe: bool) -> None:
         """Store the pose relative to its keyframe (itself when it becomes one)."""
         pose_np = pose.detach().cpu().numpy().astype(np.float64)
-        if keyframe:
-            self._keyframe_poses[frame_id] = pose_np
-            reference = frame_id
-        else:
-            reference = self._last_keyframe_id
-        rel = np.linalg.inv(self._keyframe_poses[reference]) @ pose_np
-        self._frames[frame_id] = _TrackedFrame(timestamp, reference, rel)
-        self._order.append(frame_id)
-        if keyframe:
-            self._last_keyframe_id = frame_id
+        with self._poses_lock:
+            if keyframe:
+                self._keyframe_poses[frame_id] = pose_np
+                self._tracked_keyframe_poses[frame_id] = pose_np
+                reference = frame_id
+            else:
+                reference = self._last_keyframe_id
+            rel = np.linalg.inv(self._keyframe_poses[reference]) @ pose_np
+            self._frames[frame_id] = _TrackedFrame(timestamp, reference, rel)
+            self._order.append(frame_id)
+            if keyframe:
+                self._last_keyframe_id = frame_id
 
     def _map(self, frame: DeviceFrame, pose: torch.Tensor, is_keyframe: bool, run_mapping: bool) -> None:
         if is_keyframe:
@@ -317,8 +328,10 @@ class Slam:
 
     def _snapshot_keyframes(self) -> None:
         poses = self.keyframes.poses.cpu().numpy().astype(np.float64)
-        for frame_id, pose in zip(self.keyframes.frame_ids, poses):
-            self._keyframe_poses[frame_id] = pose
+        with self._poses_lock:
+            for frame_id, pose in zip(self.keyframes.frame_ids, poses):
+                self._keyframe_poses[frame_id] = pose
+            self.version += 1
 
     def _mapping_loop(self) -> None:
         while True:
@@ -339,25 +352,50 @@ class Slam:
     # -------------------------------------------------------------------- outputs
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and camera-to-world poses (N, 4, 4) of every processed frame, BA-corrected."""
-        if not self._order:
-            return np.zeros(0), np.zeros((0, 4, 4))
-        stamps = np.array([self._frames[i].timestamp for i in self._order])
-        poses = np.stack([self._keyframe_poses[self._frames[i].reference] @ self._frames[i].relative for i in self._order])
-        return stamps, poses
+        with self._poses_lock:
+            order = list(self._order)
+            if not order:
+                return np.zeros(0), np.zeros((0, 4, 4))
+            frames = [self._frames[i] for i in order]
+            poses = np.stack([self._keyframe_poses[f.reference] @ f.relative for f in frames])
+        return np.array([f.timestamp for f in frames]), poses
+
+    def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (N,) and refined poses (N, 4, 4) of the keyframes, in time order."""
+        with self._poses_lock:
+            ids = sorted(self._keyframe_poses, key=lambda k: (self._frames[k].timestamp, k))
+            if not ids:
+                return np.zeros(0), np.zeros((0, 4, 4))
+            return (np.array([self._frames[k].timestamp for k in ids]),
+                    np.stack([self._keyframe_poses[k] for k in ids]))
+
+    def newest_stamp(self) -> float | None:
+        """Timestamp of the newest keyframe (None before the first)."""
+        with self._poses_lock:
+            newest = self._last_keyframe_id
+            return None if newest is None else self._frames[newest].timestamp
+
+    def correction(self) -> np.ndarray:
+        """map_to_odom: refined @ inv(as tracked) of the newest keyframe (identity before the first)."""
+        with self._poses_lock:
+            newest = self._last_keyframe_id
+            if newest is None:
+                return np.eye(4)
+            return self._keyframe_poses[newest] @ np.linalg.inv(self._tracked_keyframe_poses[newest])
 
     def mesh(self, voxel: float | None = None):
         """Coloured triangle mesh of the current field (empty before initialisation or without a field)."""
         import trimesh
 
-        if self.field is None:
-            return trimesh.Trimesh()
         with self.lock:
+            if self.field is None or not self._initialised:
+                return trimesh.Trimesh()
             return map_mesh(self.cfg, self.field, self.bounds, self.keyframes, self.device, voxel)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray]:
         """Coloured points of the stored keyframe pixels at their refined poses."""
-        if not self.initialised:
-            return np.zeros((0, 3)), np.zeros((0, 3))
         with self.lock:
+            if not self._initialised:
+                return np.zeros((0, 3)), np.zeros((0, 3))
             return keyframe_cloud(self.keyframes, self.cfg.output.cloud_points, self.cfg.seed)
 

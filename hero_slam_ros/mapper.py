@@ -31,6 +31,7 @@ import traceback
 from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -47,6 +48,7 @@ from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_cloud_ply, write_mesh_ply, write_tum_trajectory
 from hero_slam_core.mapping.map_builder import MapBuilder
+from hero_slam_core.mapping.map_view import MapView
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
 from .conversions import (
@@ -55,12 +57,13 @@ from .conversions import (
     depth_to_metres,
     image_to_rgb,
     point_cloud2,
+    seconds_to_stamp,
     stamp_to_ns,
     transform_stamped,
 )
 from .mesh_markers import delete_all_markers, serialized_mesh_markers
 from .parameters import NodeParameters, Spec, core_config, core_specs, qos_profile
-from .runtime import WARNING_PERIOD_S, WorkerNode, run_node
+from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes
 
 NODE_NAME = "mapper"
 MAX_MARKER_VERTICES = 60000  # RViz copes with TRIANGLE_LIST markers of this size
@@ -82,13 +85,17 @@ def _not_empty(value: str) -> str | None:
     return None if value else "must not be empty"
 
 
-MAPPER_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.name not in ("profile", "losses")] + [
+# The engine's parameters and the keyframe input: only the standalone mapper builds a map.
+MAP_BUILDING_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.name not in ("profile", "losses")] + [
     Spec("queue_size", 10, "per-topic synchroniser queue and input history depth (messages)", minimum=1, maximum=1000),
     Spec("max_backlog", 10, "keyframes waiting for the mapper; beyond it the oldest is dropped with a warning",
          minimum=1, maximum=10000),
     Spec("ba_every", 1, "keyframes per bundle adjustment (1 = after every keyframe)", minimum=1, maximum=1000),
     Spec("sync_warning_s", 5.0, "warn, naming the missing topics, when a keyframe stays incomplete this long (s)",
          read_only=False, minimum=0.01, maximum=3600.0),
+]
+# What and where it publishes and saves: the mapper of the slam node has only these.
+MAP_OUTPUT_SPECS: list[Spec] = [
     Spec("voxel", 0.0, "marching-cubes voxel of the published and saved mesh (m); 0.0 = output.mesh_voxel",
          read_only=False, minimum=0.0, maximum=10.0),
     Spec("mesh_period_s", 5.0, "publish the mesh at most this often (s) while subscribed and changed; 0.0 = never",
@@ -100,6 +107,7 @@ MAPPER_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.name no
     Spec("save_dir", "", "folder for save_mesh / save_cloud and, on shutdown, mesh.ply and "
          "keyframe_trajectory.txt (TUM); empty = no saving", read_only=False),
 ]
+MAPPER_SPECS = MAP_BUILDING_SPECS + MAP_OUTPUT_SPECS
 
 
 @dataclass
@@ -136,25 +144,40 @@ def marker_chunks(n_faces: int, max_vertices: int = MAX_MARKER_VERTICES) -> int:
 class MapperNode(WorkerNode):
     """Maps the tracker's keyframes with ``hero_slam_core``; see the module docstring and config/mapper.yaml.
 
+    With ``shared_map`` (the slam node) it builds nothing: it publishes and saves the map that
+    ``shared_map()`` returns (the tracker's Slam, which maps as it tracks; None before the first
+    frame), subscribes no keyframe topics and forwards its reset service to ``on_reset``.
+
     For tests: ``counters``, ``warnings`` / ``last_warnings`` (per kind), ``builder`` (the
-    MapBuilder, None before the first keyframe), ``mesh_chunks`` (markers last published).
+    MapBuilder, None before the first keyframe or when shared), ``mesh_chunks`` (markers last published).
     """
 
     node_name = NODE_NAME
     worker_role = "mapping"
     worker_join_s = 60.0
 
+    def __init__(self, shared_map: Callable[[], MapView | None] | None = None,
+                 on_reset: Callable[[], None] | None = None, sibling_parameters: Sequence[str] = (), **kwargs):
+        """``sibling_parameters``: names another node of the process declares (see TrackerNode)."""
+        if (shared_map is None) != (on_reset is None):
+            raise ValueError("shared_map and on_reset go together")
+        self._shared_map = shared_map
+        self._on_shared_reset = on_reset
+        self._sibling_parameters = tuple(sibling_parameters)
+        super().__init__(**kwargs)
+
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
-        self.params = NodeParameters(self, MAPPER_SPECS)
-        self.params.check_unknown()
-        self.cfg = core_config({**self.params.as_dict(), "profile": None, "losses": []})
+        shared = self._shared_map is not None
+        self.params = NodeParameters(self, MAP_OUTPUT_SPECS if shared else MAPPER_SPECS)
+        self.params.check_unknown(self._sibling_parameters)
+        self.cfg = None if shared else core_config({**self.params.as_dict(), "profile": None, "losses": []})
         p = self.params
 
         self.counters: Counter[str] = Counter({key: 0 for key in COUNTERS})
 
-        # Executor thread.
-        self._sync = ApproximateTimeSynchronizer(list(TOPICS), SYNC_SLOP_S, p["queue_size"])
+        # Executor thread (standalone).
+        self._sync = None if shared else ApproximateTimeSynchronizer(list(TOPICS), SYNC_SLOP_S, p["queue_size"])
         self._incomplete_since: float | None = None  # monotonic time of the oldest unmatched arrival
         self._newest_stamp = -math.inf
         self._last_no_sync = -math.inf
@@ -163,8 +186,9 @@ class MapperNode(WorkerNode):
         self._pending: deque[_Input] = deque()
         self._generation = 0
 
-        # Worker thread (the builder is also read by the save services, which is thread-safe).
+        # Worker thread (the map is also read by the save services, which is thread-safe).
         self.builder: MapBuilder | None = None
+        self._seen: tuple = (None, None, -1)  # shared: id, generation and version of the map last seen
         self._camera: PinholeCamera | None = None
         self._maps = None
         self._applied_generation = 0
@@ -176,15 +200,20 @@ class MapperNode(WorkerNode):
         self._correction: np.ndarray | None = None
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
 
-        qos = qos_profile("reliable", p["queue_size"])
-        self._inputs = {
-            "color": self.create_subscription(Image, "keyframe/color", lambda m: self._on_message("color", m), qos),
-            "depth": self.create_subscription(Image, "keyframe/depth", lambda m: self._on_message("depth", m), qos),
-            "camera_info": self.create_subscription(CameraInfo, "keyframe/camera_info",
-                                                    lambda m: self._on_message("camera_info", m), qos),
-            "pose": self.create_subscription(PoseStamped, "keyframe/pose", lambda m: self._on_message("pose", m), qos),
-        }
-        self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
+        if not shared:
+            qos = qos_profile("reliable", p["queue_size"])
+            self._inputs = {
+                "color": self.create_subscription(Image, "keyframe/color",
+                                                  lambda m: self._on_message("color", m), qos),
+                "depth": self.create_subscription(Image, "keyframe/depth",
+                                                  lambda m: self._on_message("depth", m), qos),
+                "camera_info": self.create_subscription(CameraInfo, "keyframe/camera_info",
+                                                        lambda m: self._on_message("camera_info", m), qos),
+                "pose": self.create_subscription(PoseStamped, "keyframe/pose",
+                                                 lambda m: self._on_message("pose", m), qos),
+            }
+            self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
+            self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._mesh_pub = self.create_publisher(MarkerArray, "mesh", LATCHED_QOS)
         self._cloud_pub = self.create_publisher(PointCloud2, "cloud", LATCHED_QOS)
         self._map_to_odom_pub = self.create_publisher(TransformStamped, "map_to_odom", LATCHED_QOS)
@@ -192,11 +221,12 @@ class MapperNode(WorkerNode):
         self.create_service(Trigger, "~/save_mesh", self._on_save_mesh)
         self.create_service(Trigger, "~/save_cloud", self._on_save_cloud)
         self.create_service(Trigger, "~/reset", self._on_reset)
-        self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
-        self._start_worker(self._work, "hero-slam-mapper-node")
+        self._start_worker(self._work_shared if shared else self._work, "hero-slam-mapper-node")
+        source = ("the tracker's map (in-process)" if shared else
+                  f"keyframes from {', '.join(self.topics.values())} mapped on {self.cfg.device}")
         self.get_logger().info(
-            f"mapping on {self.cfg.device}; keyframes from {', '.join(self.topics.values())}; mesh every "
+            f"publishing {source}; mesh every "
             f"{p['mesh_period_s']} s, cloud every {p['cloud_period_s']} s in '{p['map_frame']}'; "
             f"saving to {p['save_dir'] or '(nowhere: save_dir not set)'}"
         )
@@ -250,6 +280,12 @@ class MapperNode(WorkerNode):
         self._warn("no_sync", text, period=max(limit, WARNING_PERIOD_S))
 
     def _on_reset(self, request, response):
+        response.success = True
+        if self._shared_map is not None:
+            self._on_shared_reset()  # the tracker resets the Slam; the worker then clears the outputs
+            response.message = "map and trajectory reset: the next frame starts a new map"
+            self.get_logger().info(response.message)
+            return response
         self._sync.reset()
         self._incomplete_since = None
         with self._cond:
@@ -260,7 +296,6 @@ class MapperNode(WorkerNode):
         self.counters["dropped_reset"] += waiting
         self.counters["resets"] += 1
         self._clear_outputs()
-        response.success = True
         response.message = "map reset: the next keyframe starts a new map"
         self.get_logger().info(response.message)
         return response
@@ -274,13 +309,17 @@ class MapperNode(WorkerNode):
             self.mesh_chunks = 0
             self._published = {"mesh": -1, "cloud": -1}
 
+    def _view(self) -> MapView | None:
+        """The map to publish and save: the shared one, or the builder this node feeds."""
+        return self._shared_map() if self._shared_map is not None else self.builder
+
     def _save(self, response, what: str):
         folder = self.params["save_dir"]
         response.success = False
         if not folder:
             response.message = f"cannot save the {what}: the save_dir parameter is not set"
             return response
-        builder = self.builder
+        builder = self._view()
         path = Path(folder).expanduser() / (MESH_FILE if what == "mesh" else CLOUD_FILE)
         try:
             if what == "mesh":
@@ -332,7 +371,8 @@ class MapperNode(WorkerNode):
                         self._process(item)
                     else:
                         self.counters["dropped_reset"] += 1
-                self._publish_due()
+                if self.builder is not None:
+                    self._publish_due(self.builder)
             except Exception as exc:  # noqa: BLE001 - the node keeps running on the next keyframe
                 if self._stop or not self.context.ok():
                     return
@@ -342,6 +382,41 @@ class MapperNode(WorkerNode):
                                error=True)
                 except Exception:  # noqa: BLE001
                     traceback.print_exc()
+
+    def _work_shared(self) -> None:
+        """Publish the shared map as it changes; clear the outputs when it is reset or replaced."""
+        while True:
+            with self._cond:
+                if not self._stop:
+                    self._cond.wait(0.05)
+                if self._stop:
+                    return
+            try:
+                view = self._view()
+                if view is None:
+                    continue
+                seen = (id(view), view.generation)
+                if seen[:2] != self._seen[:2]:
+                    if self._seen[0] is not None:
+                        self.counters["resets"] += 1
+                        self._correction = None
+                        self._clear_outputs()
+                    self._seen = (*seen, -1)
+                if view.version != self._seen[2]:  # new keyframes or bundle adjustment
+                    self._seen = (*seen, view.version)
+                    stamp = view.newest_stamp()
+                    if stamp is None:
+                        continue
+                    self._stamp = seconds_to_stamp(stamp)
+                    self.counters["keyframes"] = len(view.keyframe_trajectory()[0])
+                    self._publish_correction(view)
+                self._publish_due(view)
+            except Exception as exc:  # noqa: BLE001 - the node keeps publishing
+                if self._stop or not self.context.ok():
+                    return
+                self.counters["errors"] += 1
+                self._warn("error", f"publishing the map failed: {type(exc).__name__}: {exc}\n"
+                           f"{traceback.format_exc()}", error=True)
 
     def _apply_reset(self, generation: int) -> None:
         self._applied_generation = generation
@@ -419,11 +494,11 @@ class MapperNode(WorkerNode):
             return  # reset while mapping: the worker resets before anything is published
         self.counters["keyframes"] += 1
         self._stamp = item.stamp
-        self._publish_correction()
+        self._publish_correction(self.builder)
         return None
 
-    def _publish_correction(self) -> None:
-        correction = self.builder.correction()
+    def _publish_correction(self, view: MapView) -> None:
+        correction = view.correction()
         if self._correction is not None and np.abs(correction - self._correction).max() < CORRECTION_TOLERANCE:
             return
         self._correction = correction
@@ -431,22 +506,21 @@ class MapperNode(WorkerNode):
                                                         self.params["odom_frame"]))
         self.counters["map_to_odom_published"] += 1
 
-    def _due(self, what: str, publisher) -> bool:
+    def _due(self, what: str, publisher, view: MapView) -> bool:
         period = self.params[f"{what}_period_s"]
-        builder = self.builder
-        if period <= 0 or builder is None or not builder.initialised:
+        if period <= 0 or not view.initialised:
             return False
-        if builder.version == self._published[what] or time.monotonic() - self._last_publish[what] < period:
+        if view.version == self._published[what] or time.monotonic() - self._last_publish[what] < period:
             return False
         return publisher.get_subscription_count() > 0
 
-    def _publish_due(self) -> None:
+    def _publish_due(self, view: MapView) -> None:
         if self._applied_generation != self._generation:
             return  # a reset is pending: do not republish the old map
         frame = self.params["map_frame"]
-        if self._due("mesh", self._mesh_pub):
-            version = self.builder.version
-            mesh = self.builder.mesh(self.params["voxel"] or None)
+        if self._due("mesh", self._mesh_pub, view):
+            version = view.version
+            mesh = view.mesh(self.params["voxel"] or None)
             self._last_publish["mesh"] = time.monotonic()
             with self._publish_lock:
                 if self._applied_generation != self._generation:
@@ -461,9 +535,9 @@ class MapperNode(WorkerNode):
                 self.mesh_chunks = chunks
                 self._published["mesh"] = version
                 self.counters["mesh_published"] += 1
-        if self._due("cloud", self._cloud_pub):
-            version = self.builder.version
-            points, colors = self.builder.cloud()
+        if self._due("cloud", self._cloud_pub, view):
+            version = view.version
+            points, colors = view.cloud()
             self._last_publish["cloud"] = time.monotonic()
             with self._publish_lock:
                 if self._applied_generation != self._generation:
@@ -476,15 +550,18 @@ class MapperNode(WorkerNode):
     def _write_outputs(self) -> None:
         """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty."""
         folder = self.params["save_dir"]
-        if not folder or self.builder is None or not len(self.builder):
+        view = self._view()
+        if not folder or view is None:
+            return
+        stamps, poses = view.keyframe_trajectory()
+        if not len(stamps):
             return
         log = self._shutdown_logger()
         folder = Path(folder).expanduser()
         try:
-            stamps, poses = self.builder.keyframe_trajectory()
             write_tum_trajectory(folder / TRAJECTORY_FILE, stamps, poses)
             log.info(f"wrote {len(stamps)} keyframe poses (TUM format) to {folder / TRAJECTORY_FILE}")
-            mesh = self.builder.mesh(self.params["voxel"] or None)
+            mesh = view.mesh(self.params["voxel"] or None)
             if len(mesh.faces):
                 write_mesh_ply(folder / MESH_FILE, mesh.vertices, mesh.faces,
                                np.asarray(mesh.visual.vertex_colors)[:, :3])
@@ -498,7 +575,7 @@ class MapperNode(WorkerNode):
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run hero_slam_ros mapper`` / ``python -m hero_slam_ros.mapper``; returns the exit status."""
-    return run_node(MapperNode, NODE_NAME, args)
+    return run_nodes(lambda: [MapperNode()], NODE_NAME, args)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """What every hero_slam_ros node shares: per-kind throttled warnings, the core's logging
-forwarded to rclpy, and the ``main`` that runs a node until Ctrl-C."""
+forwarded to rclpy, and the ``main`` that runs nodes until Ctrl-C."""
 
 from __future__ import annotations
 
@@ -8,11 +8,15 @@ import math
 import threading
 import time
 from collections import Counter
-from typing import Callable
+from typing import Callable, Sequence
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -167,25 +171,31 @@ class RosLogHandler(logging.Handler):
             self.logger.info(text)
 
 
-def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
-    """Spin one node until Ctrl-C; exit status 2 (one fatal line) for a bad parameter or config.
+def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None) -> int:
+    """Spin the nodes until Ctrl-C; exit status 2 (one fatal line) for a bad parameter or config.
+
+    One node spins on a single-threaded executor; several (the slam node) on a multi-threaded
+    one, a thread per node, so one node's callbacks never wait for another's. They are
+    destroyed in the order given (the tracker before the mapper that publishes its map). The
+    core's logging goes to the first node's logger.
 
     Ctrl-C raises KeyboardInterrupt with the context still valid, so shutting down (joining
     workers, writing outputs, logging to /rosout) happens on a live context; SIGTERM (launch's
     escalation) keeps rclpy's handler, which shuts the context down first.
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGTERM)
-    node = None
+    nodes: Sequence[Node] = ()
     status = 0
     core_log = logging.getLogger("hero_slam_core")
     handler = None
     try:
-        node = make_node()
-        handler = RosLogHandler(node.get_logger())
+        nodes = make_nodes()
+        handler = RosLogHandler(nodes[0].get_logger())
         core_log.addHandler(handler)
         core_log.setLevel(logging.INFO)
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        executor = SingleThreadedExecutor() if len(nodes) == 1 else MultiThreadedExecutor(num_threads=len(nodes))
+        for node in nodes:
+            executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -193,7 +203,7 @@ def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = 
         rclpy.logging.get_logger(name).fatal(str(exc))
         status = 2
     finally:
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         if handler is not None:
             core_log.removeHandler(handler)

@@ -27,7 +27,8 @@ import sys
 import time
 import traceback
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Sequence
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TransformStamped
@@ -68,7 +69,7 @@ from .parameters import (
     core_specs,
     qos_profile,
 )
-from .runtime import WARNING_PERIOD_S, WorkerNode, run_node
+from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes
 
 NODE_NAME = "tracker"
 TRUSTED_STATES = ("init", "ok", "weak")  # states whose pose goes to pose / transform / path
@@ -88,7 +89,13 @@ PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Reli
 KEYFRAME_QOS = OUTPUT_QOS  # the mapper must not miss a keyframe: reliable, depth 10
 
 
-TRACKER_SPECS: list[Spec] = core_specs("feature_metric") + [
+def tracker_specs(profile: str) -> list[Spec]:
+    """The tracker's parameters; ``profile`` is the default tracking profile (tracker: feature_metric,
+    slam: hybrid)."""
+    return core_specs(profile) + _TRACKER_SPECS
+
+
+_TRACKER_SPECS: list[Spec] = [
     Spec("qos", "sensor_data", "input QoS: sensor_data (best effort; matches every camera driver), reliable "
          "(only reliable publishers), system_default", choices=QOS_CHOICES),
     Spec("queue_size", 10, "per-topic synchroniser queue and input history depth (messages)", minimum=1, maximum=1000),
@@ -121,6 +128,7 @@ TRACKER_SPECS: list[Spec] = core_specs("feature_metric") + [
     Spec("trajectory_path", "", "write the trajectory (TUM format) here on shutdown; empty = do not",
          read_only=False),
 ]
+TRACKER_SPECS = tracker_specs("feature_metric")
 
 
 @dataclass
@@ -153,11 +161,24 @@ class TrackerNode(WorkerNode):
     worker_role = "tracking"
     worker_join_s = 30.0
 
+    def __init__(self, profile: str = "feature_metric", in_process_mapping: bool = False,
+                 sibling_parameters: Sequence[str] = (), **kwargs):
+        """``profile``: the default of the profile parameter. ``in_process_mapping`` (the slam
+        node): the Slam maps in a background thread and keyframes stay in the process (no
+        keyframe/* topics). ``sibling_parameters``: names another node of the process declares
+        (a ``-p`` override reaches every node of a process)."""
+        self._specs = tracker_specs(profile)
+        self._in_process_mapping = in_process_mapping
+        self._sibling_parameters = tuple(sibling_parameters)
+        super().__init__(**kwargs)
+
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
-        self.params = NodeParameters(self, TRACKER_SPECS)
-        self.params.check_unknown()
+        self.params = NodeParameters(self, self._specs)
+        self.params.check_unknown(self._sibling_parameters)
         self.cfg = core_config(self.params.as_dict())
+        if self._in_process_mapping:  # bundle adjustment must not stall tracking
+            self.cfg = replace(self.cfg, mapping=replace(self.cfg.mapping, background=True))
         p = self.params
 
         # Every key up front: the stats timer copies the counters while the worker updates them.
@@ -204,7 +225,7 @@ class TrackerNode(WorkerNode):
         self._pose_pub = publisher("publish_pose", PoseStamped, "pose")
         self._transform_pub = publisher("publish_transform", TransformStamped, "transform")
         self._path_pub = publisher("publish_path", Path, "path", PATH_QOS)
-        self._keyframe_pubs = {
+        self._keyframe_pubs = {} if self._in_process_mapping else {
             "color": self.create_publisher(Image, "keyframe/color", KEYFRAME_QOS),
             "depth": self.create_publisher(Image, "keyframe/depth", KEYFRAME_QOS),
             "camera_info": self.create_publisher(CameraInfo, "keyframe/camera_info", KEYFRAME_QOS),
@@ -229,7 +250,7 @@ class TrackerNode(WorkerNode):
         self.get_logger().info(
             f"profile {self.cfg.tracking.profile} on {self.cfg.device}; inputs {', '.join(self.topics.values())} "
             f"({p['qos']} QoS, slop {p['slop']} s); outputs {', '.join(outputs) or 'none'} in frame "
-            f"'{p['odom_frame']}', keyframes on keyframe/*; "
+            f"'{p['odom_frame']}', keyframes {'mapped in-process' if self._in_process_mapping else 'on keyframe/*'}; "
             f"{'newest frame only while busy' if p['drop_backlog'] else 'every frame in order'}"
         )
 
@@ -309,13 +330,24 @@ class TrackerNode(WorkerNode):
         if self._camera is not None:  # camera_info may have been published once (latched)
             self._sync.add("camera_info", 0.0, self._camera)
         self._last_color_ns = None
+        self.request_reset()
+
+    def request_reset(self) -> None:
+        """Drop the queued frames; the worker resets the Slam (map included) before the next frame.
+
+        Thread-safe (the slam node's mapper calls it from its reset service)."""
         with self._cond:
             self._generation += 1
             waiting = len(self._pending)
             self._pending.clear()
             self._cond.notify()
-        self.counters["dropped_reset"] += waiting
-        self.counters["resets"] += 1
+            self.counters["dropped_reset"] += waiting
+            self.counters["resets"] += 1
+
+    @property
+    def slam(self) -> Slam | None:
+        """The core system (None before the first frame; replaced when camera_info changes)."""
+        return self._slam
 
     def _on_reset(self, request, response):
         self._restart()
@@ -535,6 +567,9 @@ class TrackerNode(WorkerNode):
     def _publish_keyframe(self, frame: Frame, pose: PoseStamped, child: str) -> None:
         """Undistorted colour (rgb8), depth (32FC1 m), their camera and the pose, one stamp for all."""
         pubs = self._keyframe_pubs
+        if not pubs:
+            self.counters["keyframes"] += 1  # mapped in-process by the Slam
+            return
         if not any(pub.get_subscription_count() for pub in pubs.values()):
             return
         stamp = pose.header.stamp
@@ -575,7 +610,7 @@ class TrackerNode(WorkerNode):
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run hero_slam_ros tracker`` / ``python -m hero_slam_ros.tracker``; returns the exit status."""
-    return run_node(TrackerNode, NODE_NAME, args)
+    return run_nodes(lambda: [TrackerNode()], NODE_NAME, args)
 
 
 if __name__ == "__main__":

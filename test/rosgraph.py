@@ -20,13 +20,16 @@ class NodeGraph:
 
     spin_timeout = 20.0
 
-    def __init__(self, ctx: Context, node):
+    def __init__(self, ctx: Context, node, *others, executor=None):
+        """``others``: more nodes under test (destroyed after ``node``, in order); ``executor``
+        defaults to a single-threaded one."""
         self.ctx = ctx
         self.node = node
+        self.others = list(others)
         self.feeder = rclpy.create_node("feeder", context=ctx)
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(node)
-        self.executor.add_node(self.feeder)
+        self.executor = executor or SingleThreadedExecutor(context=ctx)
+        for each in (node, *others, self.feeder):
+            self.executor.add_node(each)
         self.closed = False
 
     def spin_until(self, condition, what: str, timeout: float | None = None) -> None:
@@ -42,9 +45,9 @@ class NodeGraph:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=0.01)
 
-    def call(self, service: str) -> Trigger.Response:
-        """A std_srvs/Trigger service of the node under test (``~/service``)."""
-        client = self.feeder.create_client(Trigger, f"/{self.node.get_name()}/{service}")
+    def call(self, service: str, node_name: str | None = None) -> Trigger.Response:
+        """A std_srvs/Trigger service (``~/service``) of the node under test or of ``node_name``."""
+        client = self.feeder.create_client(Trigger, f"/{node_name or self.node.get_name()}/{service}")
         self.spin_until(client.service_is_ready, f"service {service}")
         future = client.call_async(Trigger.Request())
         self.spin_until(future.done, f"the {service} response")
@@ -55,8 +58,9 @@ class NodeGraph:
         if self.closed:
             return
         self.closed = True
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
+        for each in (self.node, *self.others):
+            self.executor.remove_node(each)
+            each.destroy_node()
         self.feeder.destroy_node()
         self.executor.shutdown()
 

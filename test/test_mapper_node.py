@@ -314,7 +314,7 @@ def test_module_entry_point_exits_cleanly(tmp_path):
         lines = []
         for line in good.stdout:
             lines.append(line)
-            if "mapping on cpu" in line:
+            if "mapped on cpu" in line:
                 break
         good.send_signal(signal.SIGINT)
         rest, _ = good.communicate(timeout=30)

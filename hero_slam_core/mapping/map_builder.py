@@ -85,7 +85,7 @@ def map_mesh(cfg: SlamConfig, field, bounds: np.ndarray, keyframes: KeyframeData
 
 
 class MapBuilder:
-    """Builds and refines the map from keyframes with known (tracked) poses.
+    """Builds and refines the map from keyframes with known (tracked) poses; a :class:`.MapView`.
 
     ``add_keyframe(frame, pose)`` takes a :class:`~hero_slam_core.datasets.base.Frame`
     (undistorted, ``frame.camera`` equal to ``camera``) and its 4x4 camera-to-world pose as the
@@ -108,12 +108,14 @@ class MapBuilder:
         self.ba_every = int(ba_every)
         self.lock = threading.Lock()  # the field's lock (shared with the Mapper)
         self._writer = threading.Lock()
+        self.generation = 0
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         """Forget the map and every keyframe (waits for a running bundle adjustment)."""
         with self._writer, self.lock:
+            self.generation += 1  # a viewer clears what it published from the previous map
             self.generator = torch.Generator().manual_seed(self.cfg.seed)
             self.bounds: np.ndarray | None = self.configured_bounds
             self.field: SceneField | None = None
