@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,21 +20,25 @@ class DeviceFrame:
     color: torch.Tensor
     depth: torch.Tensor
     camera: PinholeCamera
+    known_valid_fraction: float | None = None  # when the caller has counted already
 
     @classmethod
-    def from_frame(cls, frame: Frame, device: torch.device) -> DeviceFrame:
+    def from_frame(cls, frame: Frame, device: torch.device, valid_fraction: float | None = None) -> DeviceFrame:
         return cls(
             index=frame.index,
             timestamp=frame.timestamp,
             color=torch.from_numpy(np.ascontiguousarray(frame.color, dtype=np.float32)).to(device),
             depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)).to(device),
             camera=frame.camera,
+            known_valid_fraction=valid_fraction,
         )
 
-    @functools.cached_property
+    @property
     def valid_fraction(self) -> float:
         """Share of pixels with depth, computed once (tracking asks for it on every frame)."""
-        return float((self.depth > 0).float().mean())
+        if self.known_valid_fraction is None:
+            self.known_valid_fraction = float((self.depth > 0).float().mean())
+        return self.known_valid_fraction
 
 
 def sample_pixels(

@@ -113,7 +113,7 @@ def write_outputs(
         "failed": None,
         "rpe": None,
         "timings": _timing_summary(slam, elapsed, mesh_s),
-        "keyframes": len(slam.keyframes) if slam.keyframes is not None else 0,
+        "keyframes": len(slam.keyframe_trajectory()[0]),  # selected (the database may have thinned some)
         "device": str(slam.device),
         "config": to_dict(cfg),
     }

@@ -24,6 +24,7 @@ from .config import SlamConfig
 from .datasets.base import Frame
 from .errors import ConfigError
 from .features import make_front_end
+from .features.base import FrameFeatures
 from .field import SceneField
 from .frames import DeviceFrame
 from .geometry import PinholeCamera
@@ -75,6 +76,17 @@ class FrameResult:
     inliers: int | None = None  # verified keypoint matches (profiles with features)
     timings_ms: dict[str, float] = field(default_factory=dict)
     message: str = ""
+
+
+@dataclass
+class PreparedFrame:
+    """A frame after :meth:`Slam.prepare`: on the device, with its keypoints (None: skipped)."""
+
+    frame: Frame
+    device_frame: DeviceFrame | None
+    features: FrameFeatures | None
+    skip_reason: str = ""
+    prepare_ms: float = 0.0  # counted in the frame's track_ms
 
 
 @dataclass
@@ -155,19 +167,20 @@ class Slam:
         return self._initialised
 
     def _initialise(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
-        self.keyframes = KeyframeDatabase(self.cfg.keyframes, self.camera, self.device, seed=self.cfg.seed)
         terms: list[TrackingTerm] = []
         if self.association is not None:
             terms.append(WarpingTerm(self.cfg.warping, self.generator))
         if self.uses_field:
+            # The keyframes' pixels are the map's (bundle adjustment, cloud): only a field needs them,
+            # and a live feature_metric tracker would otherwise fill max_keyframes of memory for nothing.
+            self.keyframes = KeyframeDatabase(self.cfg.keyframes, self.camera, self.device, seed=self.cfg.seed)
             self._initialise_field(frame, raw, pose)
             terms.insert(0, RenderingTerm(
                 lambda: self.field, self.cfg.render, self.cfg.loss, self.cfg.tracking.n_pixels,
                 self.cfg.tracking.border, self.generator,
             ))
         self.tracker = Tracker(self.cfg.tracking, [*terms, *self.extra_terms], self.lock)
-        self.keyframes.add(frame, pose)
-        self._snapshot_keyframes()
+        self._map(frame, pose, is_keyframe=True, run_mapping=False)
         self._initialised = True  # last: a viewer in another thread sees a complete first map
 
     def _initialise_field(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
@@ -190,17 +203,32 @@ class Slam:
         self._raise_worker_error()
 
     # ------------------------------------------------------------------ per frame
-    def process(self, frame: Frame, initial_pose: np.ndarray | None = None) -> FrameResult:
-        """Track one frame and update the map; ``initial_pose`` fixes the first frame's pose."""
-        self._raise_worker_error()
+    def prepare(self, frame: Frame) -> PreparedFrame:
+        """The per-frame work that needs no tracking state: depth checks, the device copy, keypoints.
+
+        ``process`` calls it; a live node calls it for the next frame in another thread while
+        ``process`` tracks this one (the front-end's detector is used by this method only).
+        """
+        start = time.perf_counter()
         valid = float((frame.depth > 0).mean())
         finite = bool(np.isfinite(frame.depth).all())
         if valid < _MIN_VALID_DEPTH or not finite:
             reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"
-            log.warning("frame %d (t=%.6f) skipped: %s", frame.index, frame.timestamp, reason)
+            return PreparedFrame(frame, None, None, skip_reason=reason)
+        device_frame = DeviceFrame.from_frame(frame, self.device, valid_fraction=valid)
+        features = self.association.detect(frame.color) if self.association is not None else None
+        return PreparedFrame(frame, device_frame, features, prepare_ms=1000 * (time.perf_counter() - start))
+
+    def process(self, frame: Frame | PreparedFrame, initial_pose: np.ndarray | None = None) -> FrameResult:
+        """Track one frame (raw or from :meth:`prepare`) and update the map; ``initial_pose``
+        fixes the first frame's pose."""
+        self._raise_worker_error()
+        prepared = frame if isinstance(frame, PreparedFrame) else self.prepare(frame)
+        frame, device_frame, features = prepared.frame, prepared.device_frame, prepared.features
+        if device_frame is None:
+            log.warning("frame %d (t=%.6f) skipped: %s", frame.index, frame.timestamp, prepared.skip_reason)
             pose = self._last_pose.cpu().numpy() if self._last_pose is not None else np.eye(4)
-            return FrameResult(frame.index, frame.timestamp, pose, "skipped", message=reason)
-        device_frame = DeviceFrame.from_frame(frame, self.device)
+            return FrameResult(frame.index, frame.timestamp, pose, "skipped", message=prepared.skip_reason)
         if not self.initialised:
             start_pose = np.eye(4) if initial_pose is None else np.asarray(initial_pose, dtype=np.float64)
             pose = torch.as_tensor(start_pose, dtype=torch.float32, device=self.device)
@@ -209,15 +237,14 @@ class Slam:
             init_ms = 1000 * (time.perf_counter() - start)
             self._record(frame.index, frame.timestamp, pose, keyframe=True)
             self._remember(pose)
-            if self.association is not None:
-                self._keep_reference(device_frame, frame, self.association.detect(frame.color), pose, keyframe=True)
+            if features is not None:
+                self._keep_reference(device_frame, frame, features, pose, keyframe=True)
             return FrameResult(frame.index, frame.timestamp, start_pose, "init", is_keyframe=True, quality=1.0,
                                timings_ms={"map_ms": init_ms})
 
         start = time.perf_counter()
-        features = self.association.detect(frame.color) if self.association is not None else None
         result, message = self._track(device_frame, features)
-        track_ms = 1000 * (time.perf_counter() - start)
+        track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
         if message:
             log.info("frame %d: %s", frame.index, message)
@@ -320,16 +347,18 @@ class Slam:
                 self._last_keyframe_id = frame_id
 
     def _map(self, frame: DeviceFrame, pose: torch.Tensor, is_keyframe: bool, run_mapping: bool) -> None:
-        if is_keyframe:
-            self.keyframes.add(frame, pose)
-        if run_mapping:
-            self.mapper.bundle_adjust(frame, pose)
+        if self.keyframes is not None:
+            if is_keyframe:
+                self.keyframes.add(frame, pose)
+            if run_mapping:
+                self.mapper.bundle_adjust(frame, pose)
         self._snapshot_keyframes()
 
     def _snapshot_keyframes(self) -> None:
-        poses = self.keyframes.poses.cpu().numpy().astype(np.float64)
+        """The refined keyframe poses into the trajectory; a new map version either way."""
+        poses = self.keyframes.poses.cpu().numpy().astype(np.float64) if self.keyframes is not None else ()
         with self._poses_lock:
-            for frame_id, pose in zip(self.keyframes.frame_ids, poses):
+            for frame_id, pose in zip(self.keyframes.frame_ids if self.keyframes is not None else (), poses):
                 self._keyframe_poses[frame_id] = pose
             self.version += 1
 
@@ -393,9 +422,9 @@ class Slam:
             return map_mesh(self.cfg, self.field, self.bounds, self.keyframes, self.device, voxel)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray]:
-        """Coloured points of the stored keyframe pixels at their refined poses."""
+        """Coloured points of the stored keyframe pixels at their refined poses (none without a field)."""
         with self.lock:
-            if not self._initialised:
+            if self.keyframes is None or not self._initialised:
                 return np.zeros((0, 3)), np.zeros((0, 3))
             return keyframe_cloud(self.keyframes, self.cfg.output.cloud_points, self.cfg.seed)
 

@@ -84,11 +84,11 @@ class WarningsMixin:
 
 
 class WorkerNode(WarningsMixin, Node):
-    """A node whose heavy work runs on one worker thread.
+    """A node whose heavy work runs on worker threads.
 
     ``__init__`` runs the subclass's ``_setup`` and destroys the half-built node if it fails;
-    the worker waits on ``_cond`` and returns once ``_stop`` is set; :meth:`close` (idempotent,
-    also on ``destroy_node``) stops and joins it, then lets the subclass write its outputs
+    workers wait on ``_cond`` and return once ``_stop`` is set; :meth:`close` (idempotent,
+    also on ``destroy_node``) stops and joins them, then lets the subclass write its outputs
     (:meth:`_write_outputs`) on a logger that still works after the context shut down.
     """
 
@@ -100,7 +100,7 @@ class WorkerNode(WarningsMixin, Node):
         """Keyword arguments go to :class:`rclpy.node.Node` (``context``, ``parameter_overrides``...)."""
         super().__init__(self.node_name, **kwargs)
         self._closed = False
-        self._worker: threading.Thread | None = None
+        self._workers: list[threading.Thread] = []
         self._cond = threading.Condition()
         self._stop = False
         self._warning_log = WarningLog(self.get_logger())
@@ -118,8 +118,9 @@ class WorkerNode(WarningsMixin, Node):
         """What the node leaves behind on shutdown (after the worker stopped)."""
 
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
-        self._worker = threading.Thread(target=target, name=name, daemon=True)
-        self._worker.start()
+        worker = threading.Thread(target=target, name=name, daemon=True)
+        self._workers.append(worker)
+        worker.start()
 
     def close(self) -> None:
         """Stop the worker, then write the outputs; idempotent."""
@@ -128,12 +129,12 @@ class WorkerNode(WarningsMixin, Node):
         self._closed = True
         with self._cond:
             self._stop = True
-            self._cond.notify()
-        if self._worker is not None:
-            self._worker.join(timeout=self.worker_join_s)
-            if self._worker.is_alive():
+            self._cond.notify_all()
+        for worker in self._workers:
+            worker.join(timeout=self.worker_join_s)
+            if worker.is_alive():
                 self._shutdown_logger().error(
-                    f"the {self.worker_role} thread did not stop within {self.worker_join_s:g} s")
+                    f"the {self.worker_role} thread {worker.name} did not stop within {self.worker_join_s:g} s")
                 return
         self._write_outputs()
 

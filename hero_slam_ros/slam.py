@@ -47,7 +47,7 @@ class SlamNodes:
             raise
         if self.tracker.cfg.tracking.profile == "feature_metric":
             self.mapper.get_logger().warning(
-                "profile feature_metric builds no field: the mesh stays empty (the cloud is published)")
+                "profile feature_metric builds no field: mesh and cloud stay empty (map_to_odom is identity)")
 
     @property
     def nodes(self) -> list:

@@ -6,16 +6,19 @@ objects become messages; the parameters become a core configuration (:mod:`.para
 
 Threads. One executor thread runs every callback: the image, depth and camera_info callbacks
 only check stamps and feed the core's :class:`~hero_slam_core.sync.ApproximateTimeSynchronizer`
-(not thread-safe, hence one thread), and the services and timers are as short. A worker thread
-owns the ``Slam``: it decodes, undistorts and tracks the queued frames and publishes the
-results, so a callback never waits for tracking. A multi-threaded executor would gain nothing
-here but locking around the synchroniser. The queue between them is bounded: with
-``drop_backlog`` it holds one frame, the newest replacing a waiting one (live cameras);
-without, ``max_backlog`` frames in order, the oldest dropped with a warning on overflow
-(bag replay: slow the bag down when that warning shows).
+(not thread-safe, hence one thread per node), and the services and timers are as short. Two
+worker threads own the ``Slam``: a prepare thread decodes, checks and undistorts a frame and
+runs ``Slam.prepare`` (device copy, keypoints), and a track thread runs ``Slam.process`` and
+publishes, so the next frame is prepared while this one is tracked (OpenCV and torch release
+the GIL) and a callback never waits for either. The queues between them are bounded: with
+``drop_backlog`` each holds one frame, the newest replacing a waiting one (live cameras);
+without, ``max_backlog`` frames wait in order for the prepare thread, the oldest dropped with a
+warning on overflow (bag replay: slow the bag down when that warning shows), and one prepared
+frame for the track thread.
 
-Frames are decoded in the worker, so dropped frames cost nothing; a reset (service, time jump,
-new camera_info) bumps a generation number and the worker forgets everything older than it.
+Frames are decoded in the prepare thread, so frames dropped before it cost nothing; a reset
+(service, time jump) bumps a generation number and both threads forget everything older than
+it; the track thread resets the Slam. New camera_info starts a new Slam (a new trajectory).
 Every output carries the colour image's header stamp as received (exact nanoseconds); the
 node clock (``use_sim_time`` honoured) is only used to judge whether an input is stale.
 """
@@ -42,7 +45,7 @@ from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_tum_trajectory
-from hero_slam_core.slam import STATES, FrameResult, Slam
+from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
 from .conversions import (
@@ -142,6 +145,15 @@ class _Input:
     synced_at: float  # time.monotonic() when the synchroniser emitted it
 
 
+@dataclass
+class _Prepared:
+    """A decoded frame after Slam.prepare, waiting for the track thread."""
+
+    input: _Input
+    slam: Slam
+    prepared: PreparedFrame
+
+
 def _describe(camera: PinholeCamera) -> str:
     text = f"{camera.width}x{camera.height} fx={camera.fx:g} fy={camera.fy:g} cx={camera.cx:g} cy={camera.cy:g}"
     return text + (f" D={list(camera.distortion)}" if camera.has_distortion else "")
@@ -199,12 +211,14 @@ class TrackerNode(WorkerNode):
         self._pending: deque[_Input] = deque()
         self._generation = 0
 
-        # Worker-thread state.
-        self._slam: Slam | None = None
+        # Worker-thread state: prepare thread, then track thread (see _prepare_loop).
+        self._preparing_slam: Slam | None = None
         self._raw_camera: PinholeCamera | None = None
         self._maps = None
-        self._applied_generation = 0
         self._frame_index = 0
+        self._prepared: deque[_Prepared] = deque()  # at most one (guarded by _cond)
+        self._slam: Slam | None = None
+        self._applied_generation = 0
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
         self._path = Path()
         self._latency_ms: deque[float] = deque(maxlen=512)
@@ -244,7 +258,8 @@ class TrackerNode(WorkerNode):
         if p["stats_period_s"] > 0:
             self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
 
-        self._start_worker(self._work, "hero-slam-tracker")
+        self._start_worker(self._prepare_loop, "hero-slam-prepare")
+        self._start_worker(self._track_loop, "hero-slam-tracker")
         outputs = [name for name, pub in (("odometry", self._odometry_pub), ("pose", self._pose_pub),
                                           ("transform", self._transform_pub), ("path", self._path_pub)) if pub]
         self.get_logger().info(
@@ -317,7 +332,7 @@ class TrackerNode(WorkerNode):
                 self._pending.popleft()
                 dropped, overflow = 1, True
             self._pending.append(item)
-            self._cond.notify()
+            self._cond.notify_all()
         self.counters["dropped_busy"] += dropped
         if overflow:
             self._warn("backlog", f"the tracker is behind by max_backlog = {self.params['max_backlog']} frames: "
@@ -338,9 +353,10 @@ class TrackerNode(WorkerNode):
         Thread-safe (the slam node's mapper calls it from its reset service)."""
         with self._cond:
             self._generation += 1
-            waiting = len(self._pending)
+            waiting = len(self._pending) + len(self._prepared)
             self._pending.clear()
-            self._cond.notify()
+            self._prepared.clear()
+            self._cond.notify_all()
             self.counters["dropped_reset"] += waiting
             self.counters["resets"] += 1
 
@@ -363,8 +379,10 @@ class TrackerNode(WorkerNode):
             return response
         self._paused = True
         with self._cond:
-            waiting = len(self._pending)
+            waiting = len(self._pending) + len(self._prepared)
             self._pending.clear()
+            self._prepared.clear()
+            self._cond.notify_all()
         self.counters["dropped_paused"] += waiting
         response.message = "paused: incoming frames are dropped until resume"
         self.get_logger().info(response.message)
@@ -421,32 +439,76 @@ class TrackerNode(WorkerNode):
             f"sync-to-publish {latency} ms"
         )
 
-    # ------------------------------------------------------------------ worker thread
-    def _work(self) -> None:
+    # ------------------------------------------------------------------ worker threads
+    # Two stages, so that the next frame's decoding and keypoints overlap this frame's tracking:
+    # the prepare thread takes _pending (decode, checks, undistort, Slam.prepare) into _prepared;
+    # the track thread takes _prepared (Slam.process, publishing). Only the track thread calls
+    # process / reset / finish on a Slam; the prepare thread creates one per camera, and the
+    # track thread switches to it (finishing the old one) with the first frame prepared for it.
+
+    def _guarded(self, stage: str, step) -> bool:
+        """Run one step of a worker loop; False when the worker should end."""
+        try:
+            step()
+        except Exception as exc:  # noqa: BLE001 - the node keeps running on the next frame
+            if self._stop or not self.context.ok():
+                return False
+            self.counters["errors"] += 1  # a bug, not bad input: keep the traceback
+            try:
+                self._warn("error", f"{stage} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}",
+                           error=True)
+            except Exception:  # noqa: BLE001 - reporting must not end the worker
+                traceback.print_exc()
+        return True
+
+    def _prepare_loop(self) -> None:
         while True:
             with self._cond:
-                while not self._stop and not self._pending and self._applied_generation == self._generation:
+                while not self._stop and not self._pending:
+                    self._cond.wait(0.5)
+                if self._stop:
+                    return
+                item = self._pending.popleft()
+            if not self._guarded("preparing a frame", lambda: self._prepare(item)):
+                return
+
+    def _prepare(self, item: _Input) -> None:
+        if item.generation != self._generation:
+            self.counters["dropped_reset"] += 1
+            return
+        decoded = self._decode(item)
+        if decoded is None:
+            return
+        slam, frame = decoded
+        prepared = _Prepared(item, slam, slam.prepare(frame))
+        dropped = 0
+        with self._cond:
+            if self.params["drop_backlog"]:
+                dropped = len(self._prepared)
+                self._prepared.clear()
+            else:  # every frame in order: wait for the track thread
+                while self._prepared and not self._stop:
+                    self._cond.wait(0.5)
+            self._prepared.append(prepared)
+            self._cond.notify_all()
+        self.counters["dropped_busy"] += dropped
+
+    def _track_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._stop and not self._prepared and self._applied_generation == self._generation:
                     self._cond.wait(0.5)
                 if self._stop:
                     return
                 generation = self._generation
-                item = None if self._applied_generation != generation else self._pending.popleft()
-            try:
-                if item is None:
-                    self._apply_reset(generation)
-                elif item.generation == self._applied_generation:
-                    self._process(item)
-                else:
-                    self.counters["dropped_reset"] += 1
-            except Exception as exc:  # noqa: BLE001 - the node keeps running on the next frame
-                if self._stop or not self.context.ok():
-                    return
-                self.counters["errors"] += 1  # a bug, not bad input: keep the traceback
-                try:
-                    self._warn("error", f"tracking failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}",
-                               error=True)
-                except Exception:  # noqa: BLE001 - reporting must not end the worker
-                    traceback.print_exc()
+                item = None if self._applied_generation != generation else self._prepared.popleft()
+                self._cond.notify_all()  # the prepare thread may wait for the free slot
+            if item is None:
+                step = lambda: self._apply_reset(generation)  # noqa: E731
+            else:
+                step = lambda: self._track(item)  # noqa: E731
+            if not self._guarded("tracking", step):
+                return
 
     def _apply_reset(self, generation: int) -> None:
         self._applied_generation = generation
@@ -455,35 +517,31 @@ class TrackerNode(WorkerNode):
         self._clear_outputs()
 
     def _clear_outputs(self) -> None:
-        self._frame_index = 0
         self._previous = None
         self._path = Path()
         self._path.header.frame_id = self.params["odom_frame"]
         if self._path_pub is not None:
             self._path_pub.publish(self._path)  # an empty path clears RViz's display
 
-    def _ensure_slam(self, camera: PinholeCamera) -> bool:
-        """The Slam for ``camera``: created on the first frame, recreated when camera_info changes."""
-        if self._slam is not None and camera == self._raw_camera:
-            return True
-        if self._slam is not None:
-            self._warn("camera_changed", f"camera_info changed ({_describe(self._raw_camera)} -> "
-                       f"{_describe(camera)}): starting a new trajectory")
-            self.counters["resets"] += 1
-            self._slam.finish()
-            self._slam = None
-            self._clear_outputs()
+    def _slam_for(self, camera: PinholeCamera) -> Slam | None:
+        """(prepare thread) The Slam for ``camera``: created on the first frame and when camera_info changes."""
+        if self._preparing_slam is not None and camera == self._raw_camera:
+            return self._preparing_slam
         try:
             slam = Slam(self.cfg, camera.without_distortion())
         except UserError as exc:
             self._reject("slam", f"cannot start tracking with this configuration: {exc}")
-            return False
-        self._slam, self._raw_camera = slam, camera
+            return None
+        if self._preparing_slam is not None:
+            self._warn("camera_changed", f"camera_info changed ({_describe(self._raw_camera)} -> "
+                       f"{_describe(camera)}): starting a new trajectory")
+        self._preparing_slam, self._raw_camera = slam, camera
         self._maps = camera.undistort_maps() if camera.has_distortion else None  # once per camera
         self.get_logger().info(f"tracking with camera {_describe(camera)}")
-        return True
+        return slam
 
-    def _process(self, item: _Input) -> None:
+    def _decode(self, item: _Input) -> tuple[Slam, Frame] | None:
+        """(prepare thread) The message pair as an undistorted core Frame, or None (warned)."""
         stamp = item.color.header.stamp
         seconds = stamp_to_seconds(stamp)
         where = f"frame at t={seconds:.6f}"
@@ -503,21 +561,34 @@ class TrackerNode(WorkerNode):
         if (cw, ch) != (camera.width, camera.height):
             return self._reject("size", f"{where}: images are {cw}x{ch} but camera_info says "
                                 f"{camera.width}x{camera.height}")
-        if not self._ensure_slam(camera):
+        slam = self._slam_for(camera)
+        if slam is None:
             return None
         if invalid:
             self.counters["invalid_depth_pixels"] += invalid
             self._warn("depth_values", f"{where}: {invalid} depth pixels are NaN, infinite or negative; "
                        "treated as missing (0)")
         color, depth = camera.undistort(color, depth, self._maps)
-        frame = Frame(self._frame_index, seconds, color, depth, self._slam.camera)
-        self._frame_index += 1
-        result = self._slam.process(frame)
-        if item.generation != self._generation:
+        frame = Frame(self._frame_index, seconds, color, depth, slam.camera)
+        self._frame_index += 1  # unique within the node's life (a Slam keys its trajectory by it)
+        return slam, frame
+
+    def _track(self, item: _Prepared) -> None:
+        """(track thread) Track a prepared frame with its Slam and publish the result."""
+        if item.input.generation != self._applied_generation:
+            self.counters["dropped_reset"] += 1
+            return
+        if item.slam is not self._slam:  # the first frame of a new camera
+            if self._slam is not None:
+                self.counters["resets"] += 1
+                self._slam.finish()
+                self._clear_outputs()
+            self._slam = item.slam
+        result = self._slam.process(item.prepared)
+        if item.input.generation != self._generation:
             self.counters["dropped_reset"] += 1  # reset while tracking: the result belongs to the old trajectory
-            return None
-        self._publish(result, frame, item)
-        return None
+            return
+        self._publish(result, item.prepared.frame, item.input)
 
     def _child_frame(self, image_frame: str) -> str:
         name = self.params["camera_frame"] or image_frame

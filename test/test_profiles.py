@@ -209,7 +209,8 @@ def test_feature_metric_builds_no_field_but_tracks(feature_metric_run):
     assert all(isinstance(r.inliers, int) and r.inliers > 100 for r in results[1:])  # measured 237-272
     assert len(slam.tracker.terms) == 1 and isinstance(slam.tracker.terms[0], WarpingTerm)
     assert len(tracked) == 11 and all(set(t.terms) == set(WARPING_KEYS.values()) for t in tracked)
-    assert len(slam.keyframes) == 3  # frames 0, 5, 10 are still kept (relocalisation, cloud)
+    assert slam.keyframes is None and len(slam.cloud()[0]) == 0  # no field: no keyframe pixels kept
+    assert len(slam.relocaliser.views) == 3 and len(slam.keyframe_trajectory()[0]) == 3  # frames 0, 5, 10
 
 
 def test_feature_metric_trajectory_accuracy(feature_metric_run, room):

@@ -59,7 +59,7 @@ def test_without_keyframes_to_try_the_same_jump_is_not_recovered(room):
 
 def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resumes(room):
     slam = feature_metric_slam(room)
-    keyframes_before = len(slam.keyframes)
+    keyframes_before = len(slam.keyframe_trajectory()[0])
     garbage = replay(room[len(room) - 1], 2000)
     rng = np.random.default_rng(0)
     garbage.color = rng.random(garbage.color.shape, dtype=np.float32)
@@ -69,7 +69,7 @@ def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resume
         lost = slam.process(garbage)
         assert lost.state == "lost"
         assert not lost.is_keyframe
-    assert len(slam.keyframes) == keyframes_before
+    assert len(slam.keyframe_trajectory()[0]) == keyframes_before
     back = slam.process(replay(room[len(room) - 1], 3000))
     assert back.state in ("ok", "weak")
     assert translation_error_cm(back.pose, slam.trajectory()[1][len(room) - 1]) < 1.0

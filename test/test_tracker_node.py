@@ -239,14 +239,18 @@ class GatedSlam(Slam):
     release = threading.Event()
 
     def process(self, frame, initial_pose=None):
-        if frame.index == 0:
+        if frame.frame.index == 0:  # the node hands over prepared frames
             self.entered.set()
             assert self.release.wait(20)
         return super().process(frame, initial_pose)
 
 
-@pytest.mark.parametrize("drop_backlog, kept, dropped", [(True, [0, 5], 4), (False, [0, 4, 5], 3)])
-def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog, kept, dropped):
+@pytest.mark.parametrize("drop_backlog", [True, False])
+def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
+    """Frame 0 holds the track thread; frames 1-5 arrive. Live: only the newest (5) is tracked
+    next. In order: frames queue (max_backlog = 2 waiting, one being prepared, one prepared),
+    so 1 or 2 of them are dropped (oldest first, with a warning) depending on when the
+    prepare thread took frames 2 and 3."""
     monkeypatch.setattr(tracker_module, "Slam", GatedSlam)
     GatedSlam.entered.clear()
     GatedSlam.release.clear()
@@ -257,21 +261,31 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog, kept, dropp
     graph.spin_until(GatedSlam.entered.is_set, "the worker to start on frame 0")
     for k in range(1, 6):
         graph.publish(room[k], t + k * PERIOD_NS)
-    graph.spin_until(lambda: graph.tracker.counters["synced"] == 6, "six synchronised frames")
+    node = graph.tracker
+    graph.spin_until(lambda: node.counters["synced"] == 6, "six synchronised frames")
+    if drop_backlog:  # settled: frames 1-4 replaced, 5 prepared
+        graph.spin_until(lambda: node.counters["dropped_busy"] == 4, "the newest frame prepared")
+    else:  # settled: one prepared, one held by the waiting prepare thread, max_backlog waiting
+        graph.spin_until(lambda: len(node._prepared) == 1 and len(node._pending) == 2, "the queues full")
     GatedSlam.release.set()
-    graph.spin_until(lambda: len(graph.received["odometry"]) == len(kept), "the kept frames' odometry")
+    graph.spin_until(lambda: len(graph.received["odometry"]) + node.counters["dropped_busy"] == 6
+                     and node.counters["processed"] == len(graph.received["odometry"]), "every frame accounted for")
     graph.spin_for(0.2)  # nothing more comes
     stamps = [conv.stamp_to_ns(m.header.stamp) for m in graph.received["odometry"]]
-    assert stamps == [graph.published[k] for k in kept]
-    assert graph.tracker.counters["dropped_busy"] == dropped
-    assert graph.tracker.warnings["backlog"] == (0 if drop_backlog else dropped)
+    kept = [graph.published.index(stamp) for stamp in stamps]
+    dropped = node.counters["dropped_busy"]
+    if drop_backlog:
+        assert kept == [0, 5] and dropped == 4 and node.warnings["backlog"] == 0
+    else:
+        assert kept == sorted(kept) and kept[:2] == [0, 1] and kept[-2:] == [4, 5], kept
+        assert 1 <= dropped <= 2 and node.warnings["backlog"] == dropped
 
 
 class FailingSlam(Slam):
     """Fails on its second frame, as a bug in the core would."""
 
     def process(self, frame, initial_pose=None):
-        if frame.index == 1:
+        if frame.frame.index == 1:
             raise RuntimeError("boom")
         return super().process(frame, initial_pose)
 
