@@ -2,7 +2,8 @@
 
     python bench/bench_tracker_node.py SEQUENCE_DIR [--seconds 60] [--rate 30] [--jitter-ms 0]
 
-A feeder publishes a TUM-format sequence's 640x480 frames (looped) at ``--rate`` Hz, stamped
+A feeder publishes a TUM-format sequence's 640x480 frames at ``--rate`` Hz (played forwards,
+then backwards, and so on: the camera never teleports, so long runs stay trackable), stamped
 with the wall clock at publish time, into ``python -m hero_slam_ros.tracker`` running as its own
 process (as a user runs it, profile ``feature_metric``, live mode: newest frame while busy). The
 bench records every odometry message: latency = receive wall time - image stamp (publish time
@@ -50,7 +51,7 @@ def main() -> None:
     parser.add_argument("sequence", type=Path)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate", type=float, default=30.0)
-    parser.add_argument("--frames", type=int, default=200, help="frames loaded and looped")
+    parser.add_argument("--frames", type=int, default=200, help="frames loaded and played back and forth")
     parser.add_argument("--jitter-ms", type=float, default=0.0)
     args = parser.parse_args()
 
@@ -88,7 +89,8 @@ def main() -> None:
     while time.monotonic() < end:
         now = time.monotonic()
         if now >= next_send:
-            color, depth, info = messages[k % len(messages)]
+            lap, step = divmod(k, len(messages) - 1)
+            color, depth, info = messages[step if lap % 2 == 0 else len(messages) - 1 - step]
             k += 1
             stamp_ns = time.time_ns()
             color.header.stamp = info.header.stamp = ns_to_stamp(stamp_ns)

@@ -22,11 +22,18 @@ from .errors import ConfigError
 
 
 def shipped_config_dir() -> Path:
-    """Folder of the shipped YAML files: the checkout's ``config/`` or the installed share copy."""
-    checkout = Path(__file__).resolve().parent.parent / "config"
+    """Folder of the shipped YAML files: the checkout's ``config/`` or the installed share copy.
+
+    Installed, this module is ``<prefix>/lib/pythonX.Y/site-packages/hero_slam_core/config.py``
+    and the copy is ``<prefix>/share/hero_slam_ros/config``: the prefix is a venv for pip and
+    ``install/hero_slam_ros`` for colcon (which is not ``sys.prefix``).
+    """
+    here = Path(__file__).resolve()
+    checkout = here.parent.parent / "config"
     if checkout.is_dir():
         return checkout
-    return Path(sys.prefix) / "share" / "hero_slam_ros" / "config"
+    installed = here.parents[4] / "share" / "hero_slam_ros" / "config"
+    return installed if installed.is_dir() else Path(sys.prefix) / "share" / "hero_slam_ros" / "config"
 
 
 @dataclass

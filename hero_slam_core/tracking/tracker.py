@@ -65,7 +65,8 @@ class Tracker:
             [{"params": [rot], "lr": self.cfg.lr_rotation}, {"params": [trans], "lr": self.cfg.lr_translation}]
         )
         best_loss, best_pose, best_terms = float("inf"), initial_pose.clone(), {}
-        for _ in range(self.cfg.iterations):
+        last = self.cfg.iterations - 1
+        for iteration in range(self.cfg.iterations):
             with self.lock:
                 pose = update_pose(initial_pose, rot, trans)
                 terms = {}
@@ -76,6 +77,8 @@ class Tracker:
                 if value < best_loss or not self.cfg.keep_best:
                     best_loss, best_pose = value, pose.detach().clone()
                     best_terms = {k: float(v.detach()) for k, v in terms.items()}
+                if iteration == last and self.cfg.keep_best:
+                    break  # a step from here would never be evaluated
                 optimiser.zero_grad(set_to_none=True)
                 total.backward()
             optimiser.step()
