@@ -1,11 +1,13 @@
-"""Live tracker benchmark: latency, sustained rate, drops and memory of the ``tracker`` node.
+"""Live tracker benchmark: latency, sustained rate, drops and memory of the ``tracker`` node
+(or of the ``slam`` executable, whose tracker runs the hybrid profile and maps in-process).
 
     python bench/bench_tracker_node.py SEQUENCE_DIR [--seconds 60] [--rate 30] [--jitter-ms 0]
+                                       [--node tracker|slam] [--warmup 5]
 
 A feeder publishes a TUM-format sequence's 640x480 frames at ``--rate`` Hz (played forwards,
 then backwards, and so on: the camera never teleports, so long runs stay trackable), stamped
-with the wall clock at publish time, into ``python -m hero_slam_ros.tracker`` running as its own
-process (as a user runs it, profile ``feature_metric``, live mode: newest frame while busy). The
+with the wall clock at publish time, into ``python -m hero_slam_ros.tracker`` (or ``.slam``) running as its
+own process (as a user runs it, default profile, live mode: newest frame while busy). The
 bench records every odometry message: latency = receive wall time - image stamp (publish time
 to odometry delivery, synchronisation and transport included), the achieved odometry rate, the
 frames the tracker dropped (input frames without odometry), and the tracker process's resident
@@ -53,6 +55,10 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=30.0)
     parser.add_argument("--frames", type=int, default=200, help="frames loaded and played back and forth")
     parser.add_argument("--jitter-ms", type=float, default=0.0)
+    parser.add_argument("--node", choices=("tracker", "slam"), default="tracker")
+    parser.add_argument("--warmup", type=float, default=5.0, help="seconds streamed before measuring")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="a node parameter (repeatable), e.g. --param 'config_files:=[threads1.yaml]'")
     args = parser.parse_args()
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
@@ -64,8 +70,9 @@ def main() -> None:
     env = dict(os.environ, ROS_DOMAIN_ID=str(40 + os.getpid() % 50), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     os.environ.update(env)
     tracker = subprocess.Popen(
-        [sys.executable, "-m", "hero_slam_ros.tracker", "--ros-args", "-p", "device:=cpu", "-p", "qos:=reliable",
-         "-p", "stats_period_s:=10.0"], env=env)
+        [sys.executable, "-m", f"hero_slam_ros.{args.node}", "--ros-args", "-p", "device:=cpu", "-p", "qos:=reliable",
+         "-p", "stats_period_s:=10.0",
+         *[arg for param in args.param for arg in ("-p", param)]], env=env)
     rclpy.init()
     node = Node("bench_feeder")
     pubs = {name: node.create_publisher(kind, topic, 10) for name, kind, topic in (
@@ -83,7 +90,7 @@ def main() -> None:
     sent, memory, k = 0, [], 0
     start = time.monotonic()
     next_send, next_memory = start, start
-    warmup_end = start + 5.0
+    warmup_end = start + args.warmup
     end = warmup_end + args.seconds
     measured_sent, measured_from = 0, None
     while time.monotonic() < end:
@@ -111,7 +118,8 @@ def main() -> None:
     first, _ = measured_from
     lat = np.array(latencies[first:]) / 1e6
     out_rate = len(lat) / args.seconds
-    print(f"input {args.rate:.0f} Hz for {args.seconds:.0f} s (after 5 s warm-up), 640x480, depth jitter {args.jitter_ms} ms")
+    print(f"{args.node}: input {args.rate:.0f} Hz for {args.seconds:.0f} s (after {args.warmup:g} s warm-up), "
+          f"640x480, depth jitter {args.jitter_ms} ms")
     print(f"  frames sent {measured_sent}, odometry received {len(lat)} ({out_rate:.1f} Hz), "
           f"dropped {measured_sent - len(lat)} ({100 * (1 - len(lat) / max(measured_sent, 1)):.1f} %)")
     if len(lat):
