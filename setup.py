@@ -33,7 +33,8 @@ setup(
         "ros-jazzy-rclpy[fastrtps]",
         "ros-jazzy-common-interfaces",
     ],
-    extras_require={"test": ["pytest>=7"]},
+    # colcon: test_colcon_workspace.py builds the package in a ROS 2 workspace as a user would.
+    extras_require={"test": ["pytest>=7", "colcon-common-extensions>=0.3"]},
     entry_points={
         "console_scripts": [
             "hero-slam = hero_slam_core.cli:main",

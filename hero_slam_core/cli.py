@@ -1,4 +1,4 @@
-"""``hero-slam``: run, demo and eval from the command line.
+"""``hero-slam``: run, demo, eval and convert from the command line.
 
 User errors (a missing folder, a typo in a YAML key, a malformed image) print one line and
 exit with status 2; anything else is a bug and keeps its traceback.
@@ -79,18 +79,38 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run SLAM on a dataset sequence")
-    run.add_argument("--dataset", required=True, choices=KINDS)
-    run.add_argument("path", type=Path, help="sequence folder")
+    run.add_argument("--dataset", required=True, choices=(*KINDS, "bag"),
+                     help="dataset format; bag = a rosbag2 folder (as hero-slam convert writes)")
+    run.add_argument("path", type=Path, help="sequence folder (or bag folder)")
     run.add_argument("--interval", type=int, default=1, metavar="N", help="use every N-th frame")
     run.add_argument("--start", type=int, default=0, help="first frame index")
     run.add_argument("--end", type=int, default=None, help="stop before this frame index")
     run.add_argument("--camera", default=None, metavar="fx,fy,cx,cy[,k1,k2,p1,p2,k3]",
                      help="intrinsics of a TUM-format folder recorded with another camera")
+    run.add_argument("--bag-topics", default=None, metavar="color=/a,depth=/b,camera_info=/c",
+                     help="--dataset bag: topics of the streams when they differ from the converter's")
     _add_run_arguments(run)
 
     demo = sub.add_parser("demo", help="generate the synthetic demo sequence and run it with the CPU profile")
     demo.add_argument("--frames", type=int, default=DEMO_FRAMES, help="frames in the generated sequence")
     _add_run_arguments(demo)
+
+    conv = sub.add_parser("convert", help="convert a dataset sequence to a rosbag2 (sqlite3 or mcap)")
+    conv.add_argument("kind", choices=KINDS, help="dataset format of PATH")
+    conv.add_argument("path", type=Path, help="sequence folder")
+    conv.add_argument("--out", type=Path, required=True, metavar="BAG", help="bag folder to write (must not exist)")
+    conv.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3")
+    conv.add_argument("--interval", type=int, default=1, metavar="N", help="every N-th frame")
+    conv.add_argument("--start", type=float, default=0.0, metavar="S", help="seconds after the first frame")
+    conv.add_argument("--end", type=float, default=None, metavar="E", help="seconds after the first frame")
+    conv.add_argument("--depth-encoding", choices=("16UC1", "32FC1"), default="16UC1",
+                      help="16UC1 millimetres (what RGB-D drivers publish) or 32FC1 metres (lossless)")
+    conv.add_argument("--camera", default=None, metavar="fx,fy,cx,cy[,k1,k2,p1,p2,k3]",
+                      help="intrinsics of a TUM-format folder recorded with another camera")
+    conv.add_argument("--topics", default=None, metavar="color=/a,depth=/b,...",
+                      help="topic names other than the defaults (color, depth, camera_info, ground_truth, tf, tf_static)")
+    conv.add_argument("--overwrite", action="store_true", help="replace an existing BAG (once the new one is complete)")
+    conv.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("eval", help="ATE and RPE of an estimate against ground truth (TUM format)")
     ev.add_argument("gt", type=Path)
@@ -103,7 +123,13 @@ def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, **select
     from .runner import run_sequence
     from .slam import resolve_device
 
-    cfg = build_config(dataset, args.config, args.device, args.full_budget, args.profile, args.losses)
+    if dataset == "bag":  # the configuration of the dataset it was converted from
+        from .bags.sequence import bag_config_name
+
+        config_name = bag_config_name(path)
+    else:
+        config_name = dataset
+    cfg = build_config(config_name, args.config, args.device, args.full_budget, args.profile, args.losses)
     sequence = open_dataset(dataset, path, **selection)
     bounds = getattr(sequence, "scene_bounds", None) if not cfg.scene.bounds else None
     log.info("%s: %d frames, camera %dx%d, device %s", path, len(sequence), sequence.camera.width,
@@ -112,6 +138,19 @@ def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, **select
     ate_text = f"ATE RMSE: {summary.ate_rmse_cm:.3f} cm" if summary.ate_rmse_cm is not None else "no ground truth"
     print(f"{summary.frames} frames at {summary.fps:.2f} fps; {ate_text}; outputs in {summary.out_dir}")
     return 130 if summary.interrupted else 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from .bags.convert import convert_sequence
+    from .bags.layout import BagTopics
+
+    sequence = open_dataset(args.kind, args.path, interval=args.interval, camera=args.camera)
+    source = {"dataset": args.kind, "source_path": str(args.path.resolve()), "interval": str(args.interval)}
+    summary = convert_sequence(sequence, args.out, storage=args.storage, depth_encoding=args.depth_encoding,
+                               start_s=args.start, end_s=args.end, topics=BagTopics.parse(args.topics),
+                               source=source, overwrite=args.overwrite, progress=not args.quiet)
+    print(summary)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,7 +165,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             out = args.out or Path("hero_slam_output") / args.path.resolve().name
             return _run(args, args.dataset, args.path, out, start=args.start, end=args.end,
-                        interval=args.interval, camera=args.camera)
+                        interval=args.interval, camera=args.camera, bag_topics=args.bag_topics)
+        if args.command == "convert":
+            return _convert(args)
         if args.command == "demo":
             from .datasets.synthetic import ensure_sequence
 

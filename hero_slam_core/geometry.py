@@ -12,10 +12,30 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from .errors import UserError
 
 _SMALL_ANGLE = 1e-4
+
+
+def rotation_to_quaternion(rotations: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions xyzw with ``w >= 0`` (one
+    text per pose in files and messages); a non-orthonormal input is projected onto SO(3)."""
+    rotations = np.asarray(rotations, dtype=np.float64)
+    flat = rotations.reshape(-1, 3, 3)
+    quats = Rotation.from_matrix(flat).as_quat() if len(flat) else np.zeros((0, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    quats[quats[:, 3] < 0] *= -1
+    return quats.reshape(*rotations.shape[:-2], 4)
+
+
+def quaternion_to_rotation(quats: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions xyzw (normalised here) -> (..., 3, 3) rotation matrices."""
+    quats = np.asarray(quats, dtype=np.float64)
+    flat = quats.reshape(-1, 4)
+    matrices = Rotation.from_quat(flat).as_matrix() if len(flat) else np.zeros((0, 3, 3))
+    return matrices.reshape(*quats.shape[:-1], 3, 3)
 
 
 def skew(v: torch.Tensor) -> torch.Tensor:

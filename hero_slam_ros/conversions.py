@@ -13,9 +13,7 @@ of the Jazzy Python message classes this relies on (rosidl_generator_py 0.22):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from fractions import Fraction
 
 import numpy as np
 import torch
@@ -31,16 +29,21 @@ from geometry_msgs.msg import (
     Vector3,
 )
 from nav_msgs.msg import Odometry, Path
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
-from hero_slam_core.geometry import PinholeCamera, se3_log
-
-
-class MessageError(ValueError):
-    """A message that cannot be converted; the text names the field and the problem."""
-
+from hero_slam_core.geometry import PinholeCamera, rotation_to_quaternion, se3_log
+from hero_slam_core.io.message_fields import (  # noqa: F401 - the nodes' conversions API
+    MessageError,
+    camera_from_info,
+    camera_info_fields,
+    depth_fields,
+    depth_to_metres,
+    image_to_rgb,
+    pose_matrix,
+    rgb_fields,
+)
+from hero_slam_core.timestamps import seconds_to_ns
 
 # ----------------------------------------------------------------------------- time
 
@@ -72,9 +75,10 @@ def stamp_to_seconds(t: Time) -> float:
 
 def seconds_to_stamp(s: float) -> Time:
     """Time nearest to ``s`` seconds, rounded from the float's exact value (no 1e9 product error)."""
-    if not math.isfinite(s):
-        raise MessageError(f"cannot stamp a non-finite time {s}")
-    return ns_to_stamp(round(Fraction(s) * _NS))
+    try:
+        return ns_to_stamp(seconds_to_ns(s))
+    except ValueError as exc:
+        raise MessageError(str(exc)) from None
 
 
 def header(stamp: Time, frame_id: str) -> Header:
@@ -82,158 +86,32 @@ def header(stamp: Time, frame_id: str) -> Header:
 
 
 # ----------------------------------------------------------------------------- images
-
-# encoding -> (channels, dtype, channel indices giving R, G, B)
-_COLOUR_ENCODINGS = {
-    "rgb8": (3, np.uint8, (0, 1, 2)),
-    "bgr8": (3, np.uint8, (2, 1, 0)),
-    "rgba8": (4, np.uint8, (0, 1, 2)),
-    "bgra8": (4, np.uint8, (2, 1, 0)),
-    "mono8": (1, np.uint8, (0, 0, 0)),
-    "mono16": (1, np.uint16, (0, 0, 0)),
-}
-# encoding -> (dtype, metres per stored unit) as REP 118 defines them
-_DEPTH_ENCODINGS = {"16UC1": (np.uint16, 0.001), "32FC1": (np.float32, 1.0)}
+# Decoding and the field encodings live in hero_slam_core.io.message_fields (bags use them too).
 
 
-def _pixels(msg: Image, channels: int, dtype: type, kind: str) -> np.ndarray:
-    """(H, W, channels) view of ``msg.data`` honouring ``step`` padding and byte order."""
-    h, w, step = msg.height, msg.width, msg.step
-    if h == 0 or w == 0:
-        raise MessageError(f"{kind} image has zero size ({w}x{h})")
-    dt = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
-    row = w * channels * dt.itemsize
-    if step < row:
-        raise MessageError(
-            f"{kind} image step {step} is less than width x bytes per pixel = {w} x "
-            f"{channels * dt.itemsize} = {row} ({msg.encoding})"
-        )
-    if len(msg.data) != step * h:
-        raise MessageError(
-            f"{kind} image data has {len(msg.data)} bytes, but step x height = {step} x {h} = {step * h}"
-        )
-    return np.ndarray((h, w, channels), dt, buffer=msg.data, strides=(step, channels * dt.itemsize, dt.itemsize))
-
-
-def _unsupported(encoding: str, kind: str, supported: Mapping) -> MessageError:
-    return MessageError(f"unsupported {kind} encoding '{encoding}'; supported: {', '.join(supported)}")
-
-
-def image_to_rgb(msg: Image) -> np.ndarray:
-    """sensor_msgs/Image -> float32 (H, W, 3) RGB in [0, 1] (grey replicated, alpha dropped)."""
-    if msg.encoding not in _COLOUR_ENCODINGS:
-        raise _unsupported(msg.encoding, "colour", _COLOUR_ENCODINGS)
-    channels, dtype, order = _COLOUR_ENCODINGS[msg.encoding]
-    rgb = _pixels(msg, channels, dtype, "colour")[..., list(order)].astype(np.float32)
-    rgb /= np.iinfo(dtype).max
-    return rgb
-
-
-def depth_to_metres(msg: Image, depth_scale: float | None = None) -> tuple[np.ndarray, int]:
-    """sensor_msgs/Image depth -> (float32 (H, W) metres, number of invalid pixels set to 0).
-
-    ``depth_scale`` is metres per stored unit (default 0.001 for 16UC1, 1 for 32FC1). NaN, inf
-    and negative depths (REP 118's "no return" / "too near" / "too far") become 0, the value
-    the core treats as missing.
-    """
-    if msg.encoding not in _DEPTH_ENCODINGS:
-        raise _unsupported(msg.encoding, "depth", _DEPTH_ENCODINGS)
-    dtype, default_scale = _DEPTH_ENCODINGS[msg.encoding]
-    scale = default_scale if depth_scale is None else depth_scale
-    if not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"depth_scale must be a positive number of metres per unit, got {scale}")
-    depth = _pixels(msg, 1, dtype, "depth")[..., 0].astype(np.float32)
-    depth *= np.float32(scale)
-    invalid = ~np.isfinite(depth) | (depth < 0)
-    count = int(invalid.sum())
-    if count:
-        depth[invalid] = 0.0
-    return depth, count
-
-
-def _image(pixels: np.ndarray, encoding: str, stamp: Time, frame_id: str) -> Image:
-    h, w = pixels.shape[:2]
-    msg = Image(header=header(stamp, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0)
-    msg.step = pixels.nbytes // h
-    msg.data = np.ascontiguousarray(pixels).tobytes()
-    return msg
+def _image(fields: dict, stamp: Time, frame_id: str) -> Image:
+    fields = {**fields, "data": fields["data"].tobytes()}  # bytes: a memcpy into rclpy's array
+    return Image(header=header(stamp, frame_id), **fields)
 
 
 def rgb_image(color: np.ndarray, stamp: Time, frame_id: str) -> Image:
     """Float (H, W, 3) RGB in [0, 1] (or uint8) -> rgb8 Image: the inverse of :func:`image_to_rgb`."""
-    color = np.asarray(color)
-    if color.ndim != 3 or color.shape[2] != 3:
-        raise ValueError(f"colour must be (H, W, 3), got {color.shape}")
-    if color.dtype != np.uint8:
-        color = np.clip(np.rint(np.nan_to_num(color) * 255), 0, 255).astype(np.uint8)
-    return _image(color, "rgb8", stamp, frame_id)
+    return _image(rgb_fields(color), stamp, frame_id)
 
 
 def depth_image(
     depth_m: np.ndarray, stamp: Time, frame_id: str, encoding: str = "16UC1", depth_scale: float | None = None
 ) -> Image:
-    """Float (H, W) metres -> 16UC1 (units of ``depth_scale``, default mm) or 32FC1 Image.
-
-    16UC1 has no invalid value but 0, so non-finite, non-positive and out-of-range depths become 0.
-    """
-    if encoding not in _DEPTH_ENCODINGS:
-        raise _unsupported(encoding, "depth", _DEPTH_ENCODINGS)
-    dtype, default_scale = _DEPTH_ENCODINGS[encoding]
-    units = np.asarray(depth_m, dtype=np.float64) / (default_scale if depth_scale is None else depth_scale)
-    if units.ndim != 2:
-        raise ValueError(f"depth must be (H, W), got {units.shape}")
-    if dtype is np.uint16:
-        units = np.rint(units)
-        units[~(np.isfinite(units) & (units > 0) & (units <= np.iinfo(np.uint16).max))] = 0
-    return _image(units.astype(np.dtype(dtype).newbyteorder("<")), encoding, stamp, frame_id)
+    """Float (H, W) metres -> 16UC1 (units of ``depth_scale``, default mm) or 32FC1 Image."""
+    return _image(depth_fields(depth_m, encoding, depth_scale), stamp, frame_id)
 
 
 # ----------------------------------------------------------------------------- camera
 
-# distortion_model -> coefficient count, in OpenCV's order (k1, k2, p1, p2, k3[, k4, k5, k6])
-_DISTORTION_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}
-
-
-def camera_from_info(msg: CameraInfo) -> PinholeCamera:
-    """sensor_msgs/CameraInfo (K, D of the raw image) -> PinholeCamera.
-
-    rational_polynomial keeps k4..k6 when they are non-zero (PinholeCamera and OpenCV take 8);
-    all-zero D means no distortion, whatever the model.
-    """
-    if msg.width == 0 or msg.height == 0:
-        raise MessageError(f"camera_info has zero size ({msg.width}x{msg.height}): the camera is not calibrated")
-    k = [float(v) for v in msg.k]
-    fx, cx, fy, cy = k[0], k[2], k[4], k[5]
-    if not (fx > 0 and fy > 0):
-        raise MessageError(
-            f"camera_info K has a non-positive focal length (fx={fx}, fy={fy}): the camera is not calibrated"
-        )
-    d = [float(v) for v in msg.d]
-    distortion: tuple[float, ...] = ()
-    if any(d):
-        count = _DISTORTION_MODELS.get(msg.distortion_model)
-        if count is None:
-            raise MessageError(
-                f"unsupported distortion model '{msg.distortion_model}' with non-zero D {d}; "
-                f"supported: {', '.join(_DISTORTION_MODELS)}"
-            )
-        if any(d[count:]):
-            raise MessageError(f"{msg.distortion_model} takes {count} coefficients, D has {len(d)}: {d}")
-        d = (d + [0.0] * count)[:count]
-        distortion = tuple(d if any(d[5:]) else d[:5])
-    return PinholeCamera(fx, fy, cx, cy, msg.width, msg.height, distortion)
-
 
 def camera_info(camera: PinholeCamera, stamp: Time, frame_id: str) -> CameraInfo:
-    """PinholeCamera -> sensor_msgs/CameraInfo (R identity, P = [K | 0]): the inverse of the above."""
-    d = list(camera.distortion) + [0.0] * (5 - len(camera.distortion))  # 4 coefficients: k3 = 0
-    msg = CameraInfo(header=header(stamp, frame_id), width=camera.width, height=camera.height)
-    msg.distortion_model = "rational_polynomial" if len(d) == 8 else "plumb_bob"
-    msg.d = d
-    msg.k = camera.K.ravel()
-    msg.r = np.eye(3).ravel()
-    msg.p = np.hstack([camera.K, np.zeros((3, 1))]).ravel()
-    return msg
+    """PinholeCamera -> sensor_msgs/CameraInfo (R identity, P = [K | 0]): the inverse of :func:`camera_from_info`."""
+    return CameraInfo(header=header(stamp, frame_id), **camera_info_fields(camera))
 
 
 # ----------------------------------------------------------------------------- poses
@@ -248,8 +126,7 @@ def _translation_quaternion(pose: np.ndarray) -> tuple[list[float], list[float]]
     pose = np.asarray(pose, dtype=np.float64)
     if pose.shape != (4, 4):
         raise ValueError(f"pose must be 4x4, got {pose.shape}")
-    quaternion = Rotation.from_matrix(pose[:3, :3]).as_quat(canonical=True)
-    return pose[:3, 3].tolist(), quaternion.tolist()
+    return pose[:3, 3].tolist(), rotation_to_quaternion(pose[:3, :3]).tolist()
 
 
 def _pose(pose: np.ndarray) -> Pose:

@@ -38,7 +38,6 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -57,6 +56,7 @@ from .conversions import (
     depth_to_metres,
     image_to_rgb,
     point_cloud2,
+    pose_matrix,
     seconds_to_stamp,
     stamp_to_ns,
     transform_stamped,
@@ -118,21 +118,6 @@ class _Input:
     depth: Image
     camera_info: CameraInfo
     pose: PoseStamped
-
-
-def pose_matrix(msg: PoseStamped) -> np.ndarray:
-    """geometry_msgs/PoseStamped -> 4x4 camera-to-frame pose (MessageError if not a rotation)."""
-    p, q = msg.pose.position, msg.pose.orientation
-    values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
-    if not np.isfinite(values).all():
-        raise MessageError(f"pose has non-finite values {values.tolist()}")
-    norm = float(np.linalg.norm(values[3:]))
-    if abs(norm - 1.0) > 1e-3:
-        raise MessageError(f"pose orientation is not a unit quaternion (norm {norm:.6f})")
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat(values[3:] / norm).as_matrix()
-    pose[:3, 3] = values[:3]
-    return pose
 
 
 def marker_chunks(n_faces: int, max_vertices: int = MAX_MARKER_VERTICES) -> int:

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from realdata import real_data
+from realdata import TUM_FRAMES, make_tum_folder, real_data
 
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.replica import ReplicaSequence
@@ -29,13 +29,6 @@ FR1 = FREIBURG_CAMERAS[1]
 # case_1/dep_curr.png and case_2/dep_curr.png are the same file: the one fr1/xyz depth image
 # within 0.02 s of both rgb .275326 and .311267 is .295279 (official depth.txt); the
 # previous frames' depths are the nearest official depth stamps.
-TUM_FRAMES = {
-    ("case_2", "prev"): (1305031102.175304, 1305031102.160407),
-    ("case_1", "prev"): (1305031102.211214, 1305031102.226738),
-    ("case_1", "curr"): (1305031102.275326, 1305031102.295279),
-    ("case_2", "curr"): (1305031102.311267, 1305031102.295279),
-}
-LIST_HEADER = "# color images\n# file: 'rgbd_dataset_freiburg1_xyz.bag'\ntimestamp filename\n"  # as published
 
 
 @pytest.fixture(scope="module")
@@ -90,35 +83,6 @@ def assert_pose_convention(a: Frame, b: Frame, pose_a: np.ndarray, pose_b: np.nd
 
 
 # ---------------------------------------------------------------- TUM
-
-
-def gt_stamp(real: Path, row: np.ndarray) -> float:
-    """Timestamp of the official fr1/xyz ground-truth row equal to a fixture pose."""
-    official = np.loadtxt(real / "tum_groundtruth" / "freiburg1_xyz-groundtruth.txt")
-    (match,) = np.nonzero(np.abs(official[:, 1:] - row).max(axis=1) < 1e-9)
-    return float(official[match[0], 0])
-
-
-def make_tum_folder(real: Path, folder: Path, frames: list[tuple[str, str]], groundtruth: str | None = None) -> Path:
-    """A TUM-layout folder from fixture frames; ground truth = the fixture poses unless given."""
-    pairs = real / "tum_fr1_xyz_pairs"
-    (folder / "rgb").mkdir(parents=True)
-    (folder / "depth").mkdir()
-    rgb_lines, depth_lines, gt_lines = [], {}, []
-    for case, role in frames:
-        rgb_t, depth_t = TUM_FRAMES[(case, role)]
-        shutil.copy(pairs / case / f"img_{role}.png", folder / "rgb" / f"{rgb_t:.6f}.png")
-        shutil.copy(pairs / case / f"dep_{role}.png", folder / "depth" / f"{depth_t:.6f}.png")
-        rgb_lines.append(f"{rgb_t:.6f} rgb/{rgb_t:.6f}.png\n")
-        depth_lines[depth_t] = f"{depth_t:.6f} depth/{depth_t:.6f}.png\n"
-        row = np.loadtxt(pairs / case / f"pose_{role}.txt")
-        gt_lines.append(f"{gt_stamp(real, row):.4f} " + " ".join(f"{v:.4f}" for v in row) + "\n")
-    (folder / "rgb.txt").write_text(LIST_HEADER + "".join(rgb_lines))
-    (folder / "depth.txt").write_text(LIST_HEADER.replace("color images", "depth maps") + "".join(depth_lines.values()))
-    (folder / "groundtruth.txt").write_text(
-        groundtruth if groundtruth is not None else "# timestamp tx ty tz qx qy qz qw\n" + "".join(sorted(gt_lines))
-    )
-    return folder
 
 
 @pytest.fixture

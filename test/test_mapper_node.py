@@ -37,7 +37,6 @@ from hero_slam_ros.mapper import (
     MAPPER_SPECS,
     MapperNode,
     marker_chunks,
-    pose_matrix,
 )
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.tracker import TrackerNode
@@ -219,7 +218,7 @@ def test_bad_keyframes_warn_and_reset_publishes_deleteall(graphs, room):
 
     graph.publish(frame, t0 + 3000)  # the next good keyframe is mapped
     graph.spin_until(lambda: node.counters["keyframes"] == 1 and graph.received["mesh"], "a good keyframe's mesh")
-    np.testing.assert_allclose(pose_matrix(conv.pose_stamped(frame.gt_pose, conv.ns_to_stamp(0), "odom")),
+    np.testing.assert_allclose(conv.pose_matrix(conv.pose_stamped(frame.gt_pose, conv.ns_to_stamp(0), "odom")),
                                frame.gt_pose, atol=1e-9)
 
     response = graph.call("save_mesh")

@@ -13,9 +13,9 @@ import os
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import UserError
+from ..geometry import quaternion_to_rotation, rotation_to_quaternion
 from .atomic import write_text_atomic
 
 _COLUMNS = "timestamp tx ty tz qx qy qz qw"
@@ -55,7 +55,7 @@ def read_tum_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
         raise UserError(f"trajectory file {path} holds no poses")
     data = np.asarray(rows, dtype=np.float64)
     poses = np.tile(np.eye(4), (len(data), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(data[:, 4:8]).as_matrix()
+    poses[:, :3, :3] = quaternion_to_rotation(data[:, 4:8])
     poses[:, :3, 3] = data[:, 1:4]
     return data[:, 0].copy(), poses
 
@@ -72,9 +72,7 @@ def write_tum_trajectory(path: str | os.PathLike, timestamps: np.ndarray, poses:
         raise ValueError(f"need (N, 4, 4) poses for N timestamps, got {poses.shape} and {timestamps.shape}")
     if not (np.isfinite(poses).all() and np.isfinite(timestamps).all()):
         raise UserError(f"refusing to write non-finite poses or timestamps to {path}")
-    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat() if len(poses) else np.zeros((0, 4))
-    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
-    quats[quats[:, 3] < 0] *= -1
+    quats = rotation_to_quaternion(poses[:, :3, :3])
     lines = [f"# {_COLUMNS}"]
     for stamp, pose, q in zip(timestamps, poses, quats):
         tx, ty, tz = pose[:3, 3]

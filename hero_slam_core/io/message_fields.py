@@ -1,0 +1,183 @@
+"""ROS messages <-> numpy at the level of fields: Image, CameraInfo, Pose.
+
+rclpy's message classes (the nodes) and the ``rosbags`` typestore's (bag conversion and
+reading) have the same field names, so decoding reads fields only, and encoding returns the
+fields (:func:`rgb_fields`, :func:`depth_fields`, :func:`camera_info_fields`) for the caller's
+class. Encodings follow REP 118: depth 16UC1 in millimetres, 32FC1 in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from ..geometry import PinholeCamera, quaternion_to_rotation
+
+
+class MessageError(ValueError):
+    """A message that cannot be converted; the text names the field and the problem."""
+
+
+# encoding -> (channels, dtype, channel indices giving R, G, B)
+_COLOUR_ENCODINGS = {
+    "rgb8": (3, np.uint8, (0, 1, 2)),
+    "bgr8": (3, np.uint8, (2, 1, 0)),
+    "rgba8": (4, np.uint8, (0, 1, 2)),
+    "bgra8": (4, np.uint8, (2, 1, 0)),
+    "mono8": (1, np.uint8, (0, 0, 0)),
+    "mono16": (1, np.uint16, (0, 0, 0)),
+}
+# encoding -> (dtype, metres per stored unit) as REP 118 defines them
+_DEPTH_ENCODINGS = {"16UC1": (np.uint16, 0.001), "32FC1": (np.float32, 1.0)}
+
+
+def _pixels(msg, channels: int, dtype: type, kind: str) -> np.ndarray:
+    """(H, W, channels) view of ``msg.data`` honouring ``step`` padding and byte order."""
+    h, w, step = msg.height, msg.width, msg.step
+    if h == 0 or w == 0:
+        raise MessageError(f"{kind} image has zero size ({w}x{h})")
+    dt = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
+    row = w * channels * dt.itemsize
+    if step < row:
+        raise MessageError(
+            f"{kind} image step {step} is less than width x bytes per pixel = {w} x "
+            f"{channels * dt.itemsize} = {row} ({msg.encoding})"
+        )
+    if len(msg.data) != step * h:
+        raise MessageError(
+            f"{kind} image data has {len(msg.data)} bytes, but step x height = {step} x {h} = {step * h}"
+        )
+    return np.ndarray((h, w, channels), dt, buffer=msg.data, strides=(step, channels * dt.itemsize, dt.itemsize))
+
+
+def _unsupported(encoding: str, kind: str, supported: Mapping) -> MessageError:
+    return MessageError(f"unsupported {kind} encoding '{encoding}'; supported: {', '.join(supported)}")
+
+
+def image_to_rgb(msg) -> np.ndarray:
+    """sensor_msgs/Image -> float32 (H, W, 3) RGB in [0, 1] (grey replicated, alpha dropped)."""
+    if msg.encoding not in _COLOUR_ENCODINGS:
+        raise _unsupported(msg.encoding, "colour", _COLOUR_ENCODINGS)
+    channels, dtype, order = _COLOUR_ENCODINGS[msg.encoding]
+    rgb = _pixels(msg, channels, dtype, "colour")[..., list(order)].astype(np.float32)
+    rgb /= np.iinfo(dtype).max
+    return rgb
+
+
+def depth_to_metres(msg, depth_scale: float | None = None) -> tuple[np.ndarray, int]:
+    """sensor_msgs/Image depth -> (float32 (H, W) metres, number of invalid pixels set to 0).
+
+    ``depth_scale`` is metres per stored unit (default 0.001 for 16UC1, 1 for 32FC1). NaN, inf
+    and negative depths (REP 118's "no return" / "too near" / "too far") become 0, the value
+    the core treats as missing.
+    """
+    if msg.encoding not in _DEPTH_ENCODINGS:
+        raise _unsupported(msg.encoding, "depth", _DEPTH_ENCODINGS)
+    dtype, default_scale = _DEPTH_ENCODINGS[msg.encoding]
+    scale = default_scale if depth_scale is None else depth_scale
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"depth_scale must be a positive number of metres per unit, got {scale}")
+    depth = _pixels(msg, 1, dtype, "depth")[..., 0].astype(np.float32)
+    depth *= np.float32(scale)
+    invalid = ~np.isfinite(depth) | (depth < 0)
+    count = int(invalid.sum())
+    if count:
+        depth[invalid] = 0.0
+    return depth, count
+
+def _fields(pixels: np.ndarray, encoding: str) -> dict:
+    """height, width, encoding, is_bigendian, step and data (contiguous uint8, little-endian)."""
+    h, w = pixels.shape[:2]
+    data = np.ascontiguousarray(pixels).reshape(-1).view(np.uint8)
+    return {"height": h, "width": w, "encoding": encoding, "is_bigendian": 0, "step": pixels.nbytes // h,
+            "data": data}
+
+
+def rgb_fields(color: np.ndarray) -> dict:
+    """Float (H, W, 3) RGB in [0, 1] (or uint8) -> rgb8 Image fields: the inverse of :func:`image_to_rgb`."""
+    color = np.asarray(color)
+    if color.ndim != 3 or color.shape[2] != 3:
+        raise ValueError(f"colour must be (H, W, 3), got {color.shape}")
+    if color.dtype != np.uint8:
+        color = np.clip(np.rint(np.nan_to_num(color) * 255), 0, 255).astype(np.uint8)
+    return _fields(color, "rgb8")
+
+
+def depth_fields(depth_m: np.ndarray, encoding: str = "16UC1", depth_scale: float | None = None) -> dict:
+    """Float (H, W) metres -> 16UC1 (units of ``depth_scale``, default mm) or 32FC1 Image fields.
+
+    16UC1 has no invalid value but 0, so non-finite, non-positive and out-of-range depths become 0.
+    """
+    if encoding not in _DEPTH_ENCODINGS:
+        raise _unsupported(encoding, "depth", _DEPTH_ENCODINGS)
+    dtype, default_scale = _DEPTH_ENCODINGS[encoding]
+    units = np.asarray(depth_m, dtype=np.float64) / (default_scale if depth_scale is None else depth_scale)
+    if units.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {units.shape}")
+    if dtype is np.uint16:
+        units = np.rint(units)
+        units[~(np.isfinite(units) & (units > 0) & (units <= np.iinfo(np.uint16).max))] = 0
+    return _fields(units.astype(np.dtype(dtype).newbyteorder("<")), encoding)
+
+
+# distortion_model -> coefficient count, in OpenCV's order (k1, k2, p1, p2, k3[, k4, k5, k6])
+_DISTORTION_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}
+
+
+def camera_from_info(msg) -> PinholeCamera:
+    """sensor_msgs/CameraInfo (K, D of the raw image) -> PinholeCamera.
+
+    rational_polynomial keeps k4..k6 when they are non-zero (PinholeCamera and OpenCV take 8);
+    all-zero D means no distortion, whatever the model.
+    """
+    if msg.width == 0 or msg.height == 0:
+        raise MessageError(f"camera_info has zero size ({msg.width}x{msg.height}): the camera is not calibrated")
+    k = [float(v) for v in msg.k]
+    fx, cx, fy, cy = k[0], k[2], k[4], k[5]
+    if not (fx > 0 and fy > 0):
+        raise MessageError(
+            f"camera_info K has a non-positive focal length (fx={fx}, fy={fy}): the camera is not calibrated"
+        )
+    d = [float(v) for v in msg.d]
+    distortion: tuple[float, ...] = ()
+    if any(d):
+        count = _DISTORTION_MODELS.get(msg.distortion_model)
+        if count is None:
+            raise MessageError(
+                f"unsupported distortion model '{msg.distortion_model}' with non-zero D {d}; "
+                f"supported: {', '.join(_DISTORTION_MODELS)}"
+            )
+        if any(d[count:]):
+            raise MessageError(f"{msg.distortion_model} takes {count} coefficients, D has {len(d)}: {d}")
+        d = (d + [0.0] * count)[:count]
+        distortion = tuple(d if any(d[5:]) else d[:5])
+    return PinholeCamera(fx, fy, cx, cy, msg.width, msg.height, distortion)
+
+
+def camera_info_fields(camera: PinholeCamera) -> dict:
+    """PinholeCamera -> CameraInfo fields (R identity, P = [K | 0]): the inverse of :func:`camera_from_info`."""
+    d = list(camera.distortion) + [0.0] * (5 - len(camera.distortion))  # 4 coefficients: k3 = 0
+    return {
+        "width": camera.width, "height": camera.height,
+        "distortion_model": "rational_polynomial" if len(d) == 8 else "plumb_bob",
+        "d": np.asarray(d, dtype=np.float64), "k": camera.K.astype(np.float64).ravel(),
+        "r": np.eye(3).ravel(), "p": np.hstack([camera.K, np.zeros((3, 1))]).astype(np.float64).ravel(),
+    }
+
+
+def pose_matrix(msg) -> np.ndarray:
+    """geometry_msgs Pose or PoseStamped -> 4x4 pose (MessageError if not finite or not a unit quaternion)."""
+    pose_msg = getattr(msg, "pose", msg)
+    p, q = pose_msg.position, pose_msg.orientation
+    values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise MessageError(f"pose has non-finite values {values.tolist()}")
+    norm = float(np.linalg.norm(values[3:]))
+    if abs(norm - 1.0) > 1e-3:
+        raise MessageError(f"pose orientation is not a unit quaternion (norm {norm:.6f})")
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_to_rotation(values[3:])
+    pose[:3, 3] = values[:3]
+    return pose

@@ -1,0 +1,254 @@
+"""rosbag2 conversion (hero-slam convert) and reading (hero-slam run --dataset bag), with rosbags."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from realdata import TUM_FRAMES, make_tum_folder, real_data
+from rosbags.rosbag2 import Reader, Writer
+from rosbags.rosbag2.metadata import QosDurability, QosReliability
+
+from hero_slam_core import cli
+from hero_slam_core.bags import messages
+from hero_slam_core.bags.convert import OPTICAL_IN_LINK, convert_sequence
+from hero_slam_core.bags.layout import (
+    CAMERA_INFO,
+    IMAGE,
+    SENSOR_QOS,
+    TYPESTORE,
+    BagTopics,
+)
+from hero_slam_core.bags.sequence import BagSequence
+from hero_slam_core.datasets import open_dataset
+from hero_slam_core.datasets.replica import ReplicaSequence
+from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.datasets.tum import TumSequence
+from hero_slam_core.errors import DatasetError, UserError
+from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.io.message_fields import (
+    camera_from_info,
+    depth_to_metres,
+    image_to_rgb,
+    pose_matrix,
+)
+
+MM = 0.5e-3 + 1e-6  # 16UC1 millimetres: rounding error
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    root = generate_sequence(tmp_path_factory.mktemp("bags") / "room", n_frames=12, width=160, height=120, seed=0)
+    return SyntheticSequence(root)
+
+
+def read_back(bag: Path) -> dict[str, list]:
+    """Every message by topic, deserialised with the Jazzy typestore (as a third-party tool would)."""
+    out: dict[str, list] = {}
+    with Reader(bag) as reader:
+        for connection, t_ns, raw in reader.messages():
+            msg = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+            out.setdefault(connection.topic, []).append((t_ns, msg))
+    return out
+
+
+def assert_frames_match(source, bag_frames, depth_tolerance: float) -> None:
+    assert len(source) == len(bag_frames)
+    for a, b in zip(source, bag_frames):
+        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-9)
+        np.testing.assert_allclose(b.color, a.color, atol=0.5 / 255 + 1e-6)  # rgb8 quantisation
+        np.testing.assert_allclose(b.depth, a.depth, atol=depth_tolerance)
+        if a.gt_pose is not None:
+            np.testing.assert_allclose(b.gt_pose, a.gt_pose, atol=1e-9)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+@pytest.mark.parametrize("encoding, tolerance", [("16UC1", MM), ("32FC1", 1e-7)])
+def test_round_trip_of_the_synthetic_room(room, tmp_path, storage, encoding, tolerance):
+    bag = tmp_path / "room_bag"
+    summary = convert_sequence(room, bag, storage=storage, depth_encoding=encoding, progress=False,
+                               source={"dataset": "synthetic"})
+    assert summary.frames == len(room) and summary.size_bytes > 0 and summary.path == bag
+    assert [p.name for p in tmp_path.iterdir()] == ["room_bag"]  # no scratch folder left
+    topics = BagTopics()
+    got = read_back(bag)
+    assert {k: len(v) for k, v in got.items()} == {topics.color: 12, topics.depth: 12, topics.camera_info: 12,
+                                                   topics.ground_truth: 12, topics.tf: 12, topics.tf_static: 1}
+    stamps = [round(f.timestamp * 1e9) for f in room]
+    for topic in (topics.color, topics.depth, topics.camera_info, topics.ground_truth):
+        assert [t for t, _ in got[topic]] == stamps  # bag time = header stamp = the dataset's stamp
+        assert [messages.stamp_ns(m) for _, m in got[topic]] == stamps
+    for (_, color), (_, depth), (_, info), (_, truth), frame in zip(
+            got[topics.color], got[topics.depth], got[topics.camera_info], got[topics.ground_truth], room):
+        assert color.encoding == "rgb8" and depth.encoding == encoding
+        assert color.header.frame_id == depth.header.frame_id == "camera_color_optical_frame"
+        np.testing.assert_allclose(image_to_rgb(color), frame.color, atol=0.5 / 255 + 1e-6)
+        np.testing.assert_allclose(depth_to_metres(depth)[0], frame.depth, atol=tolerance)
+        assert camera_from_info(info) == room.camera and info.distortion_model == "plumb_bob"
+        assert truth.header.frame_id == "world"
+        np.testing.assert_allclose(pose_matrix(truth), frame.gt_pose, atol=1e-12)
+    transform = got[topics.tf_static][0][1].transforms[0]
+    assert (transform.header.frame_id, transform.child_frame_id) == ("camera_link", "camera_color_optical_frame")
+    q = transform.transform.rotation
+    np.testing.assert_allclose(pose_matrix(messages.PoseStamped(header=transform.header, pose=messages.Pose(
+        position=messages.Point(x=0.0, y=0.0, z=0.0), orientation=q))), OPTICAL_IN_LINK, atol=1e-12)
+    tf = got[topics.tf][3][1].transforms[0]
+    assert (tf.header.frame_id, tf.child_frame_id) == ("world", "camera_ground_truth")
+    assert tf.transform.translation.x == pytest.approx(room[3].gt_pose[0, 3])
+
+    with Reader(bag) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
+    assert qos[topics.color] == SENSOR_QOS and qos[topics.color].reliability == QosReliability.BEST_EFFORT
+    assert qos[topics.tf_static].durability == QosDurability.TRANSIENT_LOCAL
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["storage_identifier"] == storage
+    assert info["custom_data"]["hero_slam.dataset"] == "synthetic"
+    assert info["custom_data"]["hero_slam.depth_encoding"] == encoding
+    assert "hero_slam.converter_version" in info["custom_data"]
+
+    sequence = BagSequence(bag)  # our reader gives back the source frames
+    assert sequence.camera == room.camera and sequence.config_name == "synthetic"
+    assert_frames_match(list(room), list(sequence), tolerance)
+    np.testing.assert_allclose(sequence.gt_poses, room.gt_poses, atol=1e-12)
+
+
+def test_real_tum_pairs_and_replica_frames_round_trip(tmp_path):
+    real = real_data()
+    folder = make_tum_folder(real, tmp_path / "rgbd_dataset_freiburg1_xyz", list(TUM_FRAMES))
+    tum = TumSequence(folder)  # fr1: distorted raw images, undistorted by the reader
+    for storage in ("sqlite3", "mcap"):
+        bag = tmp_path / f"tum_{storage}"
+        convert_sequence(tum, bag, storage=storage, progress=False, source={"dataset": "tum"})
+        sequence = BagSequence(bag)
+        assert sequence.camera == tum.camera and not sequence.camera.has_distortion
+        assert_frames_match(list(tum), list(sequence), MM)  # TUM's 1/5000 m steps, rounded to mm
+
+    replica = ReplicaSequence(real / "replica_office0" / "office0", end=4)
+    bag = tmp_path / "replica"
+    convert_sequence(replica, bag, depth_encoding="16UC1", progress=False, source={"dataset": "replica"})
+    sequence = BagSequence(bag)
+    assert sequence.camera == replica.camera and sequence.config_name == "replica"
+    assert_frames_match(list(replica), list(sequence), MM)
+    assert sequence.timestamps[1] - sequence.timestamps[0] == pytest.approx(1 / replica.fps)
+
+
+def test_start_end_seconds_interval_and_the_cli(room, tmp_path, capsys):
+    out = tmp_path / "part"
+    status = cli.main(["convert", "synthetic", str(room.root), "--out", str(out), "--interval", "2",
+                       "--start", "0.1", "--end", "0.3", "--storage", "mcap", "--quiet"])
+    every_other = [f.timestamp for f in open_dataset("synthetic", room.root, interval=2)]  # 30 Hz room
+    kept = [t for t in every_other if 0.1 - 1e-9 <= t - every_other[0] <= 0.3 + 1e-9]
+    assert len(kept) == 3 and status == 0 and "3 frames" in capsys.readouterr().out  # t = 0.133, 0.2, 0.267
+    np.testing.assert_allclose(BagSequence(out).timestamps, kept)
+    info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
+    assert info["hero_slam.interval"] == "2" and info["hero_slam.source_path"] == str(room.root.resolve())
+
+    # An existing output is refused (and left alone) unless --overwrite.
+    before = sorted(p.name for p in out.iterdir())
+    assert cli.main(["convert", "synthetic", str(room.root), "--out", str(out), "--quiet"]) == 2
+    assert "exists" in capsys.readouterr().err and sorted(p.name for p in out.iterdir()) == before
+    assert cli.main(["convert", "synthetic", str(room.root), "--out", str(out), "--overwrite", "--quiet"]) == 0
+    assert len(BagSequence(out)) == len(room)
+    assert cli.main(["convert", "synthetic", str(room.root), "--out", str(tmp_path / "x"), "--start", "5",
+                     "--quiet"]) == 2
+    assert "no frame between 5.0 s" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+class BrokenSequence(SyntheticSequence):
+    """Fails on its fifth frame, as an unreadable image would."""
+
+    def load(self, i):
+        if i == 4:
+            raise DatasetError("frame 4 is unreadable")
+        return super().load(i)
+
+
+def test_a_failed_conversion_leaves_nothing_and_keeps_an_old_bag(room, tmp_path):
+    out = tmp_path / "bag"
+    with pytest.raises(DatasetError, match="frame 4"):
+        convert_sequence(BrokenSequence(room.root), out, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    convert_sequence(room, out, progress=False)
+    with pytest.raises(DatasetError, match="frame 4"):
+        convert_sequence(BrokenSequence(room.root), out, progress=False, overwrite=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["bag"] and len(BagSequence(out)) == len(room)
+
+
+@pytest.mark.slow
+def test_run_on_the_bag_gives_the_dataset_run_trajectory(room, tmp_path, capsys):
+    """32FC1 depth is lossless, so the frames and the trajectory are the same. (16UC1's millimetre
+    rounding moves depth by up to 0.5 mm: 0.004 mm of trajectory on a semireal TUM sequence, but
+    here, at 160x120, it flips one keypoint decision and the trajectory differs by up to 5 mm.)"""
+    bag = tmp_path / "bag"
+    assert cli.main(["convert", "synthetic", str(room.root), "--out", str(bag), "--depth-encoding", "32FC1",
+                     "--quiet"]) == 0
+    common = ["--profile", "feature_metric", "--device", "cpu", "--quiet"]
+    assert cli.main(["run", "--dataset", "synthetic", str(room.root), "--out", str(tmp_path / "a"), *common]) == 0
+    assert cli.main(["run", "--dataset", "bag", str(bag), "--out", str(tmp_path / "b"), *common]) == 0
+    ta, pa = read_tum_trajectory(tmp_path / "a" / "trajectory.txt")
+    tb, pb = read_tum_trajectory(tmp_path / "b" / "trajectory.txt")
+    np.testing.assert_allclose(tb, ta, atol=1e-6)
+    assert np.linalg.norm(pb[:, :3, 3] - pa[:, :3, 3], axis=1).max() < 1e-3
+    assert "ATE RMSE" in capsys.readouterr().out.splitlines()[-1]  # ground truth came along
+
+
+def write_bag(path: Path, streams: dict[str, tuple[str, list]]) -> None:
+    """A bag of our own making: topic -> (type, [(ns, message)])."""
+    with Writer(path, version=9) as writer:
+        for topic, (msgtype, items) in streams.items():
+            conn = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            for ns, msg in items:
+                writer.write(conn, ns, bytes(TYPESTORE.serialize_cdr(msg, msgtype)))
+
+
+def test_bad_bags_give_clear_errors(room, tmp_path, capsys):
+    frame = room[0]
+    info = messages.camera_info(room.camera, 10, "cam")
+    color = messages.rgb_image(frame.color, 10, "cam")
+    depth = messages.depth_image(frame.depth, 10, "cam", "16UC1")
+
+    with pytest.raises(DatasetError, match="dataset folder not found"):
+        BagSequence(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="not a rosbag2 folder"):
+        BagSequence(tmp_path / "empty")
+
+    other = tmp_path / "other_topics"
+    write_bag(other, {"/rgb": (IMAGE, [(10, color)]), "/d": (IMAGE, [(10, depth)]), "/info": (CAMERA_INFO, [(10, info)])})
+    with pytest.raises(DatasetError) as caught:
+        BagSequence(other)
+    text = str(caught.value)
+    assert "/rgb [sensor_msgs/msg/Image]" in text and "--bag-topics" in text and "color (/camera/color/image_raw)" in text
+    mapped = BagSequence(other, topics=BagTopics.parse("color=/rgb,depth=/d,camera_info=/info"))
+    assert len(mapped) == 1 and mapped.config_name == "tum" and mapped.gt_poses is None
+    np.testing.assert_allclose(mapped[0].depth, frame.depth, atol=MM)
+    assert cli.main(["run", "--dataset", "bag", str(other), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "--bag-topics" in capsys.readouterr().err
+    with pytest.raises(DatasetError, match="bad topic mapping"):
+        BagTopics.parse("colour=/rgb")
+
+    wrong_type = tmp_path / "wrong_type"
+    write_bag(wrong_type, {"/camera/color/image_raw": (CAMERA_INFO, [(10, info)]),
+                           "/camera/depth/image_raw": (IMAGE, [(10, depth)]),
+                           "/camera/color/camera_info": (CAMERA_INFO, [(10, info)])})
+    with pytest.raises(DatasetError, match="carries sensor_msgs/msg/CameraInfo, expected sensor_msgs/msg/Image"):
+        BagSequence(wrong_type)
+
+    small = messages.camera_info(room.camera.with_size(80, 60), 10, "cam")
+    mismatch = tmp_path / "mismatch"
+    write_bag(mismatch, {"/camera/color/camera_info": (CAMERA_INFO, [(10, small)]),
+                         "/camera/color/image_raw": (IMAGE, [(11, color)]),
+                         "/camera/depth/image_raw": (IMAGE, [(11, depth)])})
+    with pytest.raises(DatasetError, match="image is 160x120 but camera_info says 80x60"):
+        BagSequence(mismatch)
+
+    truncated = tmp_path / "truncated"
+    convert_sequence(room, truncated, progress=False)
+    db = next(truncated.glob("*.db3"))
+    db.write_bytes(db.read_bytes()[: db.stat().st_size // 3])
+    with pytest.raises(UserError):
+        list(BagSequence(truncated))
+    shutil.rmtree(truncated)
