@@ -41,10 +41,12 @@ setup(
             "hero-slam-tracker = hero_slam_ros.tracker:main",
             "hero-slam-mapper = hero_slam_ros.mapper:main",
             "hero-slam-slam = hero_slam_ros.slam:main",
+            "hero-slam-replay = hero_slam_ros.replay:main",
             # ROS executable names (`ros2 run hero_slam_ros tracker`).
             "tracker = hero_slam_ros.tracker:main",
             "mapper = hero_slam_ros.mapper:main",
             "slam = hero_slam_ros.slam:main",
+            "replay = hero_slam_ros.replay:main",
         ]
     },
 )

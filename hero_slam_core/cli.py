@@ -112,6 +112,15 @@ def _parser() -> argparse.ArgumentParser:
     conv.add_argument("--overwrite", action="store_true", help="replace an existing BAG (once the new one is complete)")
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    play = sub.add_parser("replay", help="play a rosbag2 into ROS 2 (as ros2 bag play; needs hero_slam_ros)")
+    play.add_argument("bag", type=Path)
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor")
+    play.add_argument("--loop", action="store_true", help="start over at the end")
+    play.add_argument("--clock", action="store_true", help="publish /clock for use_sim_time")
+    play.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip S seconds at the start")
+    play.add_argument("--topics", nargs="+", default=[], help="play only these topics")
+    play.add_argument("--delay", type=float, default=0.0, metavar="S", help="wait S seconds before playing")
+
     ev = sub.add_parser("eval", help="ATE and RPE of an estimate against ground truth (TUM format)")
     ev.add_argument("gt", type=Path)
     ev.add_argument("est", type=Path)
@@ -153,6 +162,20 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(args: argparse.Namespace) -> int:
+    """The ROS wrapper's replay node with these options as its parameters."""
+    try:
+        from hero_slam_ros.replay import main as replay_main
+    except ImportError as exc:
+        raise UserError(f"replay needs the ROS 2 side (hero_slam_ros, rclpy): {exc}") from None
+    params = {"bag": str(args.bag), "rate": repr(float(args.rate)), "loop": str(args.loop).lower(),
+              "clock": str(args.clock).lower(), "start_offset": repr(float(args.start_offset)),
+              "delay": repr(float(args.delay))}
+    if args.topics:
+        params["topics"] = "[" + ",".join(args.topics) + "]"
+    return replay_main(["hero-slam-replay", "--ros-args", *[a for k, v in params.items() for a in ("-p", f"{k}:={v}")]])
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -168,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                         interval=args.interval, camera=args.camera, bag_topics=args.bag_topics)
         if args.command == "convert":
             return _convert(args)
+        if args.command == "replay":
+            return _replay(args)
         if args.command == "demo":
             from .datasets.synthetic import ensure_sequence
 

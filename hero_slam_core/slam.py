@@ -62,6 +62,12 @@ def resolve_device(name: str) -> torch.device:
         raise ConfigError(f"unknown device '{name}' (use auto, cpu or cuda)") from None
 
 
+def warm_up_torch() -> None:
+    """torch.optim's first optimiser imports torch._dynamo (about 1 s): a node calls this at
+    startup so that its first frame does not pay it (and drop a second of camera frames)."""
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
+
 @dataclass
 class FrameResult:
     """What ``Slam.process`` reports for one frame."""
@@ -120,6 +126,7 @@ class Slam:
             FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed)
             if profile != "rendering" else None
         )
+        warm_up_torch()
         # Guards the field: tracker and mapper iterations never interleave their forward/backward.
         self.lock = threading.Lock()
         self._poses_lock = threading.Lock()  # keyframe poses: written by tracking and mapping, read by viewers

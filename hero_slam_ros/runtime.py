@@ -12,11 +12,7 @@ from typing import Callable, Sequence
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import (
-    ExternalShutdownException,
-    MultiThreadedExecutor,
-    SingleThreadedExecutor,
-)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -172,11 +168,15 @@ class RosLogHandler(logging.Handler):
             self.logger.info(text)
 
 
-def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None) -> int:
-    """Spin the nodes until Ctrl-C; exit status 2 (one fatal line) for a bad parameter or config.
+def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
+              until: Callable[[], bool] | None = None) -> int:
+    """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
+    parameter or config.
 
-    One node spins on a single-threaded executor; several (the slam node) on a multi-threaded
-    one, a thread per node, so one node's callbacks never wait for another's. They are
+    All nodes share one single-threaded executor: their callbacks only queue work for the
+    nodes' own worker threads, so they never wait for each other's heavy work. rclpy's
+    MultiThreadedExecutor busy-waits while a callback group is busy and starves those worker
+    threads (the slam executable tracked 0.4 instead of 1.2 frames/s live with it). Nodes are
     destroyed in the order given (the tracker before the mapper that publishes its map). The
     core's logging goes to the first node's logger.
 
@@ -194,10 +194,14 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
         handler = RosLogHandler(nodes[0].get_logger())
         core_log.addHandler(handler)
         core_log.setLevel(logging.INFO)
-        executor = SingleThreadedExecutor() if len(nodes) == 1 else MultiThreadedExecutor(num_threads=len(nodes))
+        executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
-        executor.spin()
+        if until is None:
+            executor.spin()
+        else:
+            while not until():
+                executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, UserError) as exc:

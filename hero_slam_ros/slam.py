@@ -1,5 +1,8 @@
 """The ``slam`` executable: the tracker and the mapper in one process, sharing one map.
 
+Both nodes spin on one executor (see :func:`.runtime.run_nodes` for why a single-threaded one);
+each does its heavy work in threads of its own (prepare, track, bundle adjustment, publishing).
+
 The paper's full method: the tracker's :class:`~hero_slam_core.slam.Slam` runs the ``hybrid``
 profile (rendering losses on the neural field + warping losses) and maps as it tracks, bundle
 adjustment in a background thread; keyframes never leave the process. The mapper node

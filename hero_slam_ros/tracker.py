@@ -45,7 +45,7 @@ from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_tum_trajectory
-from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam
+from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam, warm_up_torch
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
 from .conversions import (
@@ -258,6 +258,7 @@ class TrackerNode(WorkerNode):
         if p["stats_period_s"] > 0:
             self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
 
+        warm_up_torch()
         self._start_worker(self._prepare_loop, "hero-slam-prepare")
         self._start_worker(self._track_loop, "hero-slam-tracker")
         outputs = [name for name, pub in (("odometry", self._odometry_pub), ("pose", self._pose_pub),

@@ -1,7 +1,7 @@
 """The slam executable in-process: tracker and mapper nodes sharing one map (hybrid profile).
 
 A feeder publishes the synthetic generator's frames as a camera driver would; the two nodes
-spin on a multi-threaded executor as ``hero-slam-slam`` runs them.
+spin on one executor as ``hero-slam-slam`` runs them.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import trimesh
 import yaml
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rosgraph import NodeGraph, check_params_file
@@ -72,7 +71,7 @@ class Graph(NodeGraph):
     def __init__(self, ctx, tracker: dict, mapper: dict):
         self.slam = SlamNodes(context=ctx, tracker_overrides=[Parameter(k, value=v) for k, v in tracker.items()],
                               mapper_overrides=[Parameter(k, value=v) for k, v in mapper.items()])
-        super().__init__(ctx, self.slam.tracker, self.slam.mapper, executor=MultiThreadedExecutor(2, context=ctx))
+        super().__init__(ctx, self.slam.tracker, self.slam.mapper)  # one executor, as run_nodes spins them
         qos = QoSProfile(depth=10)
         self.pubs = {"info": self.feeder.create_publisher(CameraInfo, "color/camera_info", qos),
                      "color": self.feeder.create_publisher(Image, "color/image", qos),

@@ -90,12 +90,13 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarra
     return pose
 
 
-def camera_trajectory(scene: Scene, timestamps: np.ndarray, seed: int) -> np.ndarray:
+def camera_trajectory(scene: Scene, timestamps: np.ndarray, seed: int, pace: float = 1.0) -> np.ndarray:
     """Hand-held-like camera-to-world poses (N, 4, 4) at ``timestamps`` (s).
 
     The camera walks a loop in the furniture-free near half of the room at ~1.25 cm per
     frame, bobbing gently, and keeps the furniture in view with slowly wandering aim and
-    roll (~0.5-1 degree per frame). Raises if a pose comes closer than ``MIN_CLEARANCE``.
+    roll (~0.5-1 degree per frame). ``pace`` scales every motion's speed (0.1: a tenth). Raises
+    if a pose comes closer than ``MIN_CLEARANCE``.
     """
     rng = np.random.default_rng([seed, 0x7A])
     center, axes, height = np.array([0.0, -0.7]), np.array([0.75, 0.35]), 1.35
@@ -105,7 +106,7 @@ def camera_trajectory(scene: Scene, timestamps: np.ndarray, seed: int) -> np.nda
     arc = np.r_[0.0, np.cumsum(steps)]
     speed, direction = 0.375, rng.choice([-1.0, 1.0])
     phases = rng.uniform(0, 2 * np.pi, 7)
-    t = np.asarray(timestamps, dtype=np.float64) - timestamps[0]
+    t = (np.asarray(timestamps, dtype=np.float64) - timestamps[0]) * pace
 
     walked = speed * t + 0.04 * np.sin(2 * np.pi * t / 5.0 + phases[0])  # uneven pace
     angle = np.interp((rng.uniform(0, arc[-1]) + direction * walked) % arc[-1], arc, angles)
@@ -185,8 +186,11 @@ def default_camera(width: int, height: int, fx: float | None = None) -> PinholeC
     return PinholeCamera(focal, focal, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
 
 
-def _request(n_frames: int, width: int, height: int, seed: int, fx: float | None, noise: bool) -> dict:
+def _request(n_frames: int, width: int, height: int, seed: int, fx: float | None, noise: bool,
+             pace: float = 1.0) -> dict:
     """The metadata fields that identify a generated sequence (what ``ensure_sequence`` compares)."""
+    if not pace > 0:
+        raise UserError(f"synthetic camera pace must be > 0, got {pace}")
     if n_frames < 1:
         raise UserError(f"synthetic sequence needs at least 1 frame, got {n_frames}")
     if width < 16 or height < 16:
@@ -195,6 +199,7 @@ def _request(n_frames: int, width: int, height: int, seed: int, fx: float | None
     return {
         "version": GENERATOR_VERSION, "seed": int(seed), "frame_count": int(n_frames),
         "width": int(width), "height": int(height), "fx": camera.fx, "noise_enabled": bool(noise),
+        "pace": float(pace),
     }
 
 
@@ -205,7 +210,7 @@ def _metadata(request: dict, camera: PinholeCamera, scene: Scene) -> dict:
           "radius": scene.sphere.radius}]
     return {
         "generator": __name__, "version": request["version"], "seed": request["seed"],
-        "frame_count": request["frame_count"], "rate_hz": FRAME_RATE,
+        "frame_count": request["frame_count"], "rate_hz": FRAME_RATE, "pace": request["pace"],
         "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
         "width": camera.width, "height": camera.height, "depth_scale": DEPTH_SCALE,
         "noise": {"enabled": request["noise_enabled"], **asdict(SENSOR)},
@@ -224,7 +229,7 @@ def _write_folder(folder: Path, request: dict) -> None:
     camera = default_camera(request["width"], request["height"], request["fx"])
     scene = make_scene(seed)
     stamps = np.arange(request["frame_count"]) / FRAME_RATE
-    poses = camera_trajectory(scene, stamps, seed)
+    poses = camera_trajectory(scene, stamps, seed, request["pace"])
     gain_phase = float(np.random.default_rng([seed, 0x6A1]).uniform(0, 2 * np.pi))
     (folder / "rgb").mkdir()
     (folder / "depth").mkdir()
@@ -250,15 +255,17 @@ def _write_folder(folder: Path, request: dict) -> None:
 
 
 def generate_sequence(out_dir: Path, n_frames: int = 60, width: int = 320, height: int = 240, seed: int = 0,
-                      fx: float | None = None, noise: bool = True, overwrite: bool = False) -> Path:
+                      fx: float | None = None, noise: bool = True, overwrite: bool = False,
+                      pace: float = 1.0) -> Path:
     """Render a synthetic TUM-layout sequence into ``out_dir`` atomically and return it.
 
     Everything is written to a temporary folder beside ``out_dir`` and renamed into place, so
     a crash never leaves a half-written sequence. An existing non-empty ``out_dir`` is
-    refused unless ``overwrite``. ``fx`` defaults to 525 scaled by ``width / 640``.
+    refused unless ``overwrite``. ``fx`` defaults to 525 scaled by ``width / 640``; ``pace``
+    scales the camera's speed (1 = walking, ~1.25 cm per frame at 30 Hz).
     """
     out_dir = Path(out_dir)
-    request = _request(n_frames, width, height, seed, fx, noise)
+    request = _request(n_frames, width, height, seed, fx, noise, pace)
     if out_dir.exists() and not out_dir.is_dir():
         raise DatasetError(f"synthetic sequence target exists and is not a folder: {out_dir}")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
@@ -291,7 +298,7 @@ def _existing_request(metadata: dict) -> dict | None:
         return {
             "version": metadata["version"], "seed": metadata["seed"], "frame_count": metadata["frame_count"],
             "width": metadata["width"], "height": metadata["height"], "fx": metadata["fx"],
-            "noise_enabled": metadata["noise"]["enabled"],
+            "noise_enabled": metadata["noise"]["enabled"], "pace": metadata.get("pace", 1.0),
         }
     except (KeyError, TypeError):
         return None

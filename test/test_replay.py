@@ -1,0 +1,187 @@
+"""Bag replay (the replay node) and the end-to-end path: convert -> replay -> slam -> odometry.
+
+In-process: the replay node, the slam process's two nodes and a recorder share one Context on
+a domain of their own, spun by one executor.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from visualization_msgs.msg import MarkerArray
+
+from hero_slam_core import cli
+from hero_slam_core.bags.convert import convert_sequence
+from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.errors import DatasetError
+from hero_slam_core.evaluation.trajectory import ate
+from hero_slam_core.io.message_fields import pose_matrix
+from hero_slam_ros import conversions as conv
+from hero_slam_ros.replay import ReplayNode
+from hero_slam_ros.slam import SlamNodes
+
+pytestmark = pytest.mark.usefixtures("ros_domain")
+
+BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+RELIABLE = QoSProfile(depth=50)
+LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """8 s at 30 Hz; the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker,
+    about one frame per second on a 2-core CPU, still sees overlapping frames at 1x."""
+    root = generate_sequence(tmp_path_factory.mktemp("replay") / "room", n_frames=240, width=320, height=240, seed=0,
+                             pace=0.1)
+    return SyntheticSequence(root)
+
+
+@pytest.fixture(scope="module")
+def bag(room, tmp_path_factory):
+    path = tmp_path_factory.mktemp("bag") / "room"
+    convert_sequence(room, path, progress=False, source={"dataset": "synthetic"})
+    return path
+
+
+def spin_until(executor, condition, what: str, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        executor.spin_once(timeout_sec=0.01)
+
+
+class Recorder:
+    """A node recording topics: name -> [(receive monotonic time, message)]."""
+
+    def __init__(self, context, topics: dict[str, tuple[type, QoSProfile]]):
+        self.node = rclpy.create_node("recorder", context=context)
+        self.got = defaultdict(list)
+        self.subs = [self.node.create_subscription(kind, name, lambda m, n=name: self.got[n].append(
+            (time.monotonic(), m)), qos) for name, (kind, qos) in topics.items()]
+
+
+def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, room):
+    rclpy.init(context=context)
+    recorder = Recorder(context, {"/camera/color/image_raw": (Image, BEST_EFFORT),
+                                  "/camera/depth/image_raw": (Image, BEST_EFFORT),
+                                  "/camera/color/camera_info": (CameraInfo, BEST_EFFORT),
+                                  "/ground_truth/pose": (PoseStamped, RELIABLE), "/clock": (Clock, BEST_EFFORT)})
+    replay = ReplayNode(context=context, parameter_overrides=[
+        Parameter("bag", value=str(bag)), Parameter("rate", value=1.0), Parameter("clock", value=True),
+        Parameter("delay", value=1.0)])
+    executor = SingleThreadedExecutor(context=context)
+    for node in (replay, recorder.node):
+        executor.add_node(node)
+    try:
+        spin_until(executor, replay.finished.is_set, "the end of the bag")
+        spin_until(executor, lambda: len(recorder.got["/ground_truth/pose"]) == len(room), "the last messages", 5)
+        assert set(replay.warnings) == {"types"} and "/tf" in replay.last_warnings["types"]  # no tf2_msgs wheel
+        stamps = [round(f.timestamp * 1e9) for f in room]
+        for topic in ("/camera/color/image_raw", "/camera/depth/image_raw", "/camera/color/camera_info",
+                      "/ground_truth/pose"):
+            got = recorder.got[topic]
+            assert [conv.stamp_to_ns(m.header.stamp) for _, m in got] == stamps, topic
+        truth = [pose_matrix(m) for _, m in recorder.got["/ground_truth/pose"]]
+        np.testing.assert_allclose(truth, room.gt_poses, atol=1e-12)
+        # The bag's relative timing at 1x: frames 1/30 s apart on arrival too.
+        arrivals = np.array([t for t, _ in recorder.got["/camera/color/image_raw"]])
+        np.testing.assert_allclose(arrivals - arrivals[0], np.array(stamps) / 1e9 - stamps[0] / 1e9, atol=0.02)
+        assert np.median(replay.lateness_ms) < 5.0
+        clock = [conv.stamp_to_ns(m.clock) for _, m in recorder.got["/clock"]]
+        # Best effort (ClockQoS) may drop one: the clock runs forward to within one clock period of the end.
+        assert clock == sorted(clock) and 0 <= stamps[-1] - clock[-1] <= 30_000_000 and len(clock) > len(room)
+    finally:
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
+
+
+def test_bad_replay_requests(context, bag, tmp_path, capsys):
+    rclpy.init(context=context)
+    with pytest.raises(DatasetError, match="bag not found"):
+        ReplayNode(context=context, parameter_overrides=[Parameter("bag", value=str(tmp_path / "none"))])
+    with pytest.raises(Exception, match="/nope not in"):
+        ReplayNode(context=context, parameter_overrides=[Parameter("bag", value=str(bag)),
+                                                         Parameter("topics", value=["/nope"])])
+    with pytest.raises(DatasetError, match="unknown message type tf2_msgs/msg/TFMessage"):
+        ReplayNode(context=context, parameter_overrides=[Parameter("bag", value=str(bag)),
+                                                         Parameter("topics", value=["/tf"])])
+    assert cli.main(["replay", str(tmp_path / "none")]) == 2
+
+
+def trajectory(messages) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (s) and 4x4 poses of recorded Odometry or PoseStamped messages."""
+    stamps = np.array([conv.stamp_to_ns(m.header.stamp) / 1e9 for m in messages])
+    return stamps, np.stack([conv.pose_matrix(m.pose) for m in messages])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rate", [1.0, 4.0])
+def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
+    quick = tmp_path / "quick.yaml"  # a small mapping budget; bounds estimated (odom is not the room's frame)
+    quick.write_text(yaml.safe_dump({"mapping": {"first_frame_iterations": 10, "iterations": 2, "n_rays": 256},
+                                     "keyframes": {"every": 2}}))
+    rclpy.init(context=context)
+    slam = SlamNodes(context=context, tracker_overrides=[
+        Parameter("device", value="cpu"), Parameter("dataset_config", value="synthetic"),
+        Parameter("config_files", value=[str(quick)]), Parameter("use_sim_time", value=True),
+        Parameter("stats_period_s", value=0.0)],
+        mapper_overrides=[Parameter("mesh_period_s", value=0.2), Parameter("cloud_period_s", value=0.2),
+                          Parameter("voxel", value=0.1)],
+        cli_args=["--ros-args", "-r", "color/image:=/camera/color/image_raw", "-r",
+                  "depth/image:=/camera/depth/image_raw", "-r", "color/camera_info:=/camera/color/camera_info"])
+    recorder = Recorder(context, {"/odometry": (Odometry, RELIABLE), "/mesh": (MarkerArray, LATCHED),
+                                  "/cloud": (PointCloud2, LATCHED), "/ground_truth/pose": (PoseStamped, RELIABLE)})
+    replay = ReplayNode(context=context, parameter_overrides=[
+        Parameter("bag", value=str(bag)), Parameter("rate", value=rate), Parameter("clock", value=True),
+        Parameter("delay", value=1.5)])
+    executor = SingleThreadedExecutor(context=context)
+    nodes = [*slam.nodes, recorder.node, replay]
+    for node in nodes:
+        executor.add_node(node)
+    tracker = slam.tracker
+    try:
+        most_waiting = 0
+
+        def done():
+            nonlocal most_waiting
+            most_waiting = max(most_waiting, len(tracker._pending) + len(tracker._prepared))
+            return replay.finished.is_set()
+
+        spin_until(executor, done, "the end of the bag", timeout=120)
+        spin_until(executor, lambda: tracker.counters["processed"] + tracker.counters["dropped_busy"]
+                   == tracker.counters["synced"] and len(recorder.got["/odometry"]) == tracker.counters["processed"],
+                   "the tracker to catch up", 60)
+        spin_until(executor, lambda: recorder.got["/mesh"] and recorder.got["/cloud"], "the mesh and the cloud", 30)
+        odometry = [m for _, m in recorder.got["/odometry"]]
+        truth = [m for _, m in recorder.got["/ground_truth/pose"]]
+        assert len(truth) == 240  # the replayed ground-truth topic, recorded like the odometry
+        result = ate(*trajectory(truth), *trajectory(odometry))  # TUM protocol: rigid alignment
+        print(f"rate {rate}x: {len(odometry)} of {len(truth)} frames tracked, dropped "
+              f"{tracker.counters['dropped_busy']}, ATE {100 * result.rmse:.2f} cm")
+        assert len(odometry) >= 3 and result.n_matched == len(odometry)
+        assert result.rmse < 0.03
+        assert tracker.counters["state_lost"] == 0 and tracker.counters["errors"] == 0
+        assert most_waiting <= 2  # bounded: one frame waiting, one prepared
+        if rate == 4.0:
+            assert tracker.counters["dropped_busy"] > 0
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+        slam.close()
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
