@@ -3,7 +3,7 @@
 ros2 bag (rosbag2_py) is not a wheel, so this plays bags with ``rosbags``: messages are read in
 time order and published as the serialized bytes they are stored as (no deserialising), each at
 ``t0 + (bag time - first - start_offset) / rate`` on the steady clock, with the recorded QoS
-(reliability, durability, depth) of each topic, and ``/clock`` (rosgraph_msgs/Clock, the bag
+(reliability, durability, depth) of each topic (or all reliable: ``qos``), and ``/clock`` (rosgraph_msgs/Clock, the bag
 time) for nodes running with ``use_sim_time`` when ``clock`` is set. ``loop`` starts over at the
 end; otherwise the node reports and exits when the bag is done.
 
@@ -50,6 +50,9 @@ REPLAY_SPECS: list[Spec] = [
     Spec("delay", 0.0, "wait this many seconds before playing (lets subscribers connect)", minimum=0.0,
          maximum=3600.0),
     Spec("topics", [], "play only these topics (empty = all)"),
+    Spec("qos", "recorded", "recorded: each topic's recorded QoS (cameras: best effort, which may drop large "
+         "images); reliable: every topic reliable (with the tracker's qos reliable: no frame lost)",
+         choices=("recorded", "reliable")),
 ]
 
 
@@ -63,8 +66,9 @@ def message_class(msgtype: str):
                            "is installed (leave the topic out with the topics parameter)") from None
 
 
-def recorded_qos(connection) -> QoSProfile:
-    """The QoS the topic's publisher offered when recorded (reliable, volatile, depth 10 without one)."""
+def recorded_qos(connection, force_reliable: bool = False) -> QoSProfile:
+    """The QoS the topic's publisher offered when recorded (reliable, volatile, depth 10 without
+    one); ``force_reliable`` keeps its durability and depth but makes it reliable."""
     profiles = getattr(connection.ext, "offered_qos_profiles", None) or []
     if not profiles:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -73,7 +77,7 @@ def recorded_qos(connection) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=max(int(qos.depth), 1),
         reliability=(ReliabilityPolicy.BEST_EFFORT if qos.reliability == QosReliability.BEST_EFFORT
-                     else ReliabilityPolicy.RELIABLE),
+                     and not force_reliable else ReliabilityPolicy.RELIABLE),
         durability=(DurabilityPolicy.TRANSIENT_LOCAL if qos.durability == QosDurability.TRANSIENT_LOCAL
                     else DurabilityPolicy.VOLATILE),
     )
@@ -115,8 +119,8 @@ class ReplayNode(WorkerNode):
                     raise
                 skipped.append(f"{connection.topic} [{connection.msgtype}]")
                 continue
-            self._bag_publishers[connection.topic] = self.create_publisher(kind, connection.topic,
-                                                                           recorded_qos(connection))
+            self._bag_publishers[connection.topic] = self.create_publisher(
+                kind, connection.topic, recorded_qos(connection, force_reliable=p["qos"] == "reliable"))
         if skipped:  # e.g. /tf: tf2_msgs has no PyPI wheel
             self._warn("types", f"not playing {', '.join(skipped)}: their message packages are not installed")
         if not self._bag_publishers:
@@ -161,7 +165,9 @@ class ReplayNode(WorkerNode):
                 if not self.params["loop"]:
                     break
             total = sum(self.published.values())
-            self.get_logger().info(f"done: {total} messages from {self.bag}")
+            late = sorted(self.lateness_ms) or [0.0]
+            self.get_logger().info(f"done: {total} messages from {self.bag}; published behind schedule by "
+                                   f"{late[len(late) // 2]:.2f} ms median, {late[-1]:.2f} ms at most")
         except DatasetError as exc:
             self._warn("bag", f"replay stopped: {exc}", error=True)
         finally:

@@ -109,6 +109,30 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
         executor.shutdown()
 
 
+def test_start_offset_loop_topics_and_reliable_qos(context, bag, room):
+    rclpy.init(context=context)
+    recorder = Recorder(context, {"/camera/color/camera_info": (CameraInfo, RELIABLE)})  # reliable: qos override
+    replay = ReplayNode(context=context, parameter_overrides=[
+        Parameter("bag", value=str(bag)), Parameter("rate", value=8.0), Parameter("loop", value=True),
+        Parameter("start_offset", value=6.0), Parameter("topics", value=["/camera/color/camera_info"]),
+        Parameter("qos", value="reliable"), Parameter("delay", value=1.0)])
+    executor = SingleThreadedExecutor(context=context)
+    for node in (replay, recorder.node):
+        executor.add_node(node)
+    try:
+        spin_until(executor, lambda: replay.loops >= 2, "two passes")
+        stamps = [conv.stamp_to_ns(m.header.stamp) / 1e9 for _, m in recorder.got["/camera/color/camera_info"]]
+        tail = [f.timestamp for f in room if f.timestamp >= room.timestamps[0] + 6.0 - 1e-9]
+        assert stamps[: 2 * len(tail)] == tail + tail  # from 6 s on, twice, nothing else
+        assert set(replay.published) == {"/camera/color/camera_info"}
+        assert not replay.finished.is_set()  # looping until stopped
+    finally:
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
+    assert replay.finished.is_set()
+
+
 def test_bad_replay_requests(context, bag, tmp_path, capsys):
     rclpy.init(context=context)
     with pytest.raises(DatasetError, match="bag not found"):
