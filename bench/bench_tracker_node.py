@@ -21,6 +21,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from hero_slam_core.datasets import open_dataset
@@ -39,6 +41,7 @@ from hero_slam_ros.conversions import (
     rgb_image,
     stamp_to_ns,
 )
+from hero_slam_ros.runtime import use_large_image_transport
 
 
 def resident_mb(pid: int) -> float:
@@ -56,6 +59,10 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200, help="frames loaded and played back and forth")
     parser.add_argument("--jitter-ms", type=float, default=0.0)
     parser.add_argument("--node", choices=("tracker", "slam"), default="tracker")
+    parser.add_argument("--default-transport", action="store_true",
+                        help="Fast DDS defaults (0.5 MB shared memory) instead of config/fastdds_large_images.xml")
+    parser.add_argument("--qos", choices=("reliable", "sensor_data"), default="sensor_data",
+                        help="camera topics' QoS (sensor_data = best effort, as camera drivers publish)")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds streamed before measuring")
     parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="a node parameter (repeatable), e.g. --param 'config_files:=[threads1.yaml]'")
@@ -67,15 +74,24 @@ def main() -> None:
     messages = [(rgb_image(f.color, zero, "camera"), depth_image(f.depth, zero, "camera"),
                  camera_info(sequence.camera, zero, "camera")) for f in frames]
 
+    if args.default_transport:  # both processes on Fast DDS's built-in transports
+        defaults = Path(tempfile.mkdtemp()) / "fastdds_defaults.xml"
+        defaults.write_text('<?xml version="1.0" encoding="UTF-8" ?><profiles xmlns="http://www.eprosima.com/'
+                            'XMLSchemas/fastRTPS_Profiles"><participant profile_name="defaults" '
+                            'is_default_profile="true"><rtps/></participant></profiles>')
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(defaults)
+    else:  # the feeder is the camera driver: it gets the profile, as the README tells users
+        use_large_image_transport()
     env = dict(os.environ, ROS_DOMAIN_ID=str(40 + os.getpid() % 50), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     os.environ.update(env)
     tracker = subprocess.Popen(
-        [sys.executable, "-m", f"hero_slam_ros.{args.node}", "--ros-args", "-p", "device:=cpu", "-p", "qos:=reliable",
+        [sys.executable, "-m", f"hero_slam_ros.{args.node}", "--ros-args", "-p", "device:=cpu", "-p", f"qos:={args.qos}",
          "-p", "stats_period_s:=10.0",
          *[arg for param in args.param for arg in ("-p", param)]], env=env)
     rclpy.init()
     node = Node("bench_feeder")
-    pubs = {name: node.create_publisher(kind, topic, 10) for name, kind, topic in (
+    camera_qos = qos_profile_sensor_data if args.qos == "sensor_data" else 10
+    pubs = {name: node.create_publisher(kind, topic, camera_qos) for name, kind, topic in (
         ("color", Image, "color/image"), ("depth", Image, "depth/image"), ("info", CameraInfo, "color/camera_info"))}
     latencies: list[float] = []
     received: list[float] = []
@@ -118,7 +134,8 @@ def main() -> None:
     first, _ = measured_from
     lat = np.array(latencies[first:]) / 1e6
     out_rate = len(lat) / args.seconds
-    print(f"{args.node}: input {args.rate:.0f} Hz for {args.seconds:.0f} s (after {args.warmup:g} s warm-up), "
+    transport = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or "Fast DDS defaults"
+    print(f"{args.node}: {args.qos} QoS, transport {transport}, input {args.rate:.0f} Hz for {args.seconds:.0f} s (after {args.warmup:g} s warm-up), "
           f"640x480, depth jitter {args.jitter_ms} ms")
     print(f"  frames sent {measured_sent}, odometry received {len(lat)} ({out_rate:.1f} Hz), "
           f"dropped {measured_sent - len(lat)} ({100 * (1 - len(lat) / max(measured_sent, 1)):.1f} %)")

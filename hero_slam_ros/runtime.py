@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections import Counter
@@ -168,6 +169,21 @@ class RosLogHandler(logging.Handler):
             self.logger.info(text)
 
 
+FASTDDS_PROFILE = "fastdds_large_images.xml"
+
+
+def use_large_image_transport() -> None:
+    """Fast DDS with a shared-memory segment large enough for RGB-D frames (config/fastdds_large_images.xml),
+    unless the user chose a profile or another RMW. Call before rclpy.init."""
+    from hero_slam_core.config import shipped_config_dir
+
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return
+    profile = shipped_config_dir() / FASTDDS_PROFILE
+    if profile.is_file():
+        os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
+
+
 def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
               until: Callable[[], bool] | None = None) -> int:
     """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
@@ -184,6 +200,7 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     workers, writing outputs, logging to /rosout) happens on a live context; SIGTERM (launch's
     escalation) keeps rclpy's handler, which shuts the context down first.
     """
+    use_large_image_transport()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGTERM)
     nodes: Sequence[Node] = ()
     status = 0

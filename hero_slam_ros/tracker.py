@@ -221,8 +221,8 @@ class TrackerNode(WorkerNode):
         self._applied_generation = 0
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
         self._path = Path()
-        self._latency_ms: deque[float] = deque(maxlen=512)
-        self._track_ms: deque[float] = deque(maxlen=512)
+        self._latency_ms: deque[float] = deque(maxlen=128)  # the last few seconds
+        self._track_ms: deque[float] = deque(maxlen=128)
 
         qos = qos_profile(p["qos"], p["queue_size"])
         self._inputs = {
@@ -432,10 +432,12 @@ class TrackerNode(WorkerNode):
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
         dropped["invalid"] = delta["invalid"]
         latency = f"{np.median(self._latency_ms):.0f}" if self._latency_ms else "-"
-        track = f"{np.median(self._track_ms):.0f}" if self._track_ms else "-"
+        track = (f"{np.median(self._track_ms):.0f} (p90 {np.percentile(self._track_ms, 90):.0f})"
+                 if self._track_ms else "-")
+        states = ", ".join(f"{s} {delta[f'state_{s}']}" for s in ("ok", "weak", "lost") if delta[f"state_{s}"])
         self.get_logger().info(
-            f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received; "
-            f"dropped in the last {period:.0f} s: {sum(dropped.values())} "
+            f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received "
+            f"({states or 'none tracked'}); dropped in the last {period:.0f} s: {sum(dropped.values())} "
             f"({', '.join(f'{k} {v}' for k, v in dropped.items())}); median track {track} ms, "
             f"sync-to-publish {latency} ms"
         )

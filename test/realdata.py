@@ -4,6 +4,7 @@ import os
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -56,4 +57,25 @@ def make_tum_folder(real: Path, folder: Path, frames: list[tuple[str, str]], gro
     (folder / "groundtruth.txt").write_text(
         groundtruth if groundtruth is not None else "# timestamp tx ty tz qx qy qz qw\n" + "".join(sorted(gt_lines))
     )
+    return folder
+
+
+def make_scannet_folder(real: Path, folder: Path) -> Path:
+    """Frames 0, 1, 2, 116 of 3dmatch_seq01; frame 2's pose invalidated, frame 1's colour 2x larger JPEG."""
+    source = real / "3dmatch_seq01"
+    for sub in ("color", "depth", "pose", "intrinsic"):
+        (folder / sub).mkdir(parents=True)
+    for n in (0, 1, 2, 116):
+        stem = source / "seq-01" / f"frame-{n:06d}"
+        if n == 1:
+            big = cv2.resize(cv2.imread(f"{stem}.color.png"), (1280, 960), interpolation=cv2.INTER_LINEAR)
+            cv2.imwrite(str(folder / "color" / "1.jpg"), big, [cv2.IMWRITE_JPEG_QUALITY, 98])
+        else:
+            shutil.copy(f"{stem}.color.png", folder / "color" / f"{n}.png")
+        shutil.copy(f"{stem}.depth.png", folder / "depth" / f"{n}.png")
+        shutil.copy(f"{stem}.pose.txt", folder / "pose" / f"{n}.txt")
+    (folder / "pose" / "2.txt").write_text("\n".join(["-inf -inf -inf -inf"] * 4) + "\n")
+    K = np.eye(4)
+    K[:3, :3] = np.loadtxt(source / "camera-intrinsics.txt")
+    np.savetxt(folder / "intrinsic" / "intrinsic_depth.txt", K)
     return folder

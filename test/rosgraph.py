@@ -78,3 +78,8 @@ def check_params_file(path: Path, node_name: str, specs) -> None:
     for i, line in enumerate(lines):
         if line.startswith("    ") and not line.lstrip().startswith("#") and ":" in line:
             assert lines[i - 1].lstrip().startswith("#"), f"no comment above '{line.strip()}'"
+
+
+def start_ns() -> int:
+    """Stamps near the wall clock (the nodes judge stale inputs on their clock), odd nanoseconds."""
+    return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from realdata import TUM_FRAMES, make_tum_folder, real_data
+from realdata import TUM_FRAMES, make_scannet_folder, make_tum_folder, real_data
 from rosbags.rosbag2 import Reader, Writer
 from rosbags.rosbag2.metadata import QosDurability, QosReliability
 
@@ -25,6 +25,7 @@ from hero_slam_core.bags.layout import (
 from hero_slam_core.bags.sequence import BagSequence
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.datasets.replica import ReplicaSequence
+from hero_slam_core.datasets.scannet import ScanNetSequence
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
 from hero_slam_core.datasets.tum import TumSequence
 from hero_slam_core.errors import DatasetError, UserError
@@ -62,7 +63,7 @@ def assert_frames_match(source, bag_frames, depth_tolerance: float) -> None:
         np.testing.assert_allclose(b.color, a.color, atol=0.5 / 255 + 1e-6)  # rgb8 quantisation
         np.testing.assert_allclose(b.depth, a.depth, atol=depth_tolerance)
         if a.gt_pose is not None:
-            np.testing.assert_allclose(b.gt_pose, a.gt_pose, atol=1e-9)
+            np.testing.assert_allclose(b.gt_pose, a.gt_pose, atol=1e-5)  # through a quaternion: re-orthonormalised
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
@@ -115,7 +116,7 @@ def test_round_trip_of_the_synthetic_room(room, tmp_path, storage, encoding, tol
     np.testing.assert_allclose(sequence.gt_poses, room.gt_poses, atol=1e-12)
 
 
-def test_real_tum_pairs_and_replica_frames_round_trip(tmp_path):
+def test_real_tum_scannet_and_replica_frames_round_trip(tmp_path):
     real = real_data()
     folder = make_tum_folder(real, tmp_path / "rgbd_dataset_freiburg1_xyz", list(TUM_FRAMES))
     tum = TumSequence(folder)  # fr1: distorted raw images, undistorted by the reader
@@ -125,6 +126,13 @@ def test_real_tum_pairs_and_replica_frames_round_trip(tmp_path):
         sequence = BagSequence(bag)
         assert sequence.camera == tum.camera and not sequence.camera.has_distortion
         assert_frames_match(list(tum), list(sequence), MM)  # TUM's 1/5000 m steps, rounded to mm
+
+    scannet = ScanNetSequence(make_scannet_folder(real, tmp_path / "scene0000_00"))  # 3DMatch frames, one pose invalid
+    bag = tmp_path / "scannet"
+    convert_sequence(scannet, bag, storage="mcap", progress=False, source={"dataset": "scannet"})
+    sequence = BagSequence(bag)
+    assert len(sequence) == 3 and sequence.config_name == "scannet"
+    assert_frames_match(list(scannet), list(sequence), MM)  # already millimetres: exact but for rounding
 
     replica = ReplicaSequence(real / "replica_office0" / "office0", end=4)
     bag = tmp_path / "replica"

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from realdata import TUM_FRAMES, make_tum_folder, real_data
+from realdata import TUM_FRAMES, make_scannet_folder, make_tum_folder, real_data
 
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.replica import ReplicaSequence
@@ -283,25 +283,7 @@ def test_replica_short_trajectory(real: Path, tmp_path: Path):
 
 @pytest.fixture
 def scannet_folder(real: Path, tmp_path: Path) -> Path:
-    """Frames 0, 1, 2, 116 of 3dmatch_seq01; frame 2's pose invalidated, frame 1's colour 2x larger JPEG."""
-    source = real / "3dmatch_seq01"
-    folder = tmp_path / "scene0000_00"
-    for sub in ("color", "depth", "pose", "intrinsic"):
-        (folder / sub).mkdir(parents=True)
-    for n in (0, 1, 2, 116):
-        stem = source / "seq-01" / f"frame-{n:06d}"
-        if n == 1:
-            big = cv2.resize(cv2.imread(f"{stem}.color.png"), (1280, 960), interpolation=cv2.INTER_LINEAR)
-            cv2.imwrite(str(folder / "color" / "1.jpg"), big, [cv2.IMWRITE_JPEG_QUALITY, 98])
-        else:
-            shutil.copy(f"{stem}.color.png", folder / "color" / f"{n}.png")
-        shutil.copy(f"{stem}.depth.png", folder / "depth" / f"{n}.png")
-        shutil.copy(f"{stem}.pose.txt", folder / "pose" / f"{n}.txt")
-    (folder / "pose" / "2.txt").write_text("\n".join(["-inf -inf -inf -inf"] * 4) + "\n")
-    K = np.eye(4)
-    K[:3, :3] = np.loadtxt(source / "camera-intrinsics.txt")
-    np.savetxt(folder / "intrinsic" / "intrinsic_depth.txt", K)
-    return folder
+    return make_scannet_folder(real, tmp_path / "scene0000_00")
 
 
 def test_scannet_layout(real: Path, scannet_folder: Path, caplog):

@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file
+from rosgraph import NodeGraph, check_params_file, start_ns
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -68,9 +67,6 @@ def quick_yaml(room, tmp_path_factory):
     }))
     return str(path)
 
-
-def start_ns() -> int:
-    return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789
 
 
 class Graph(NodeGraph):

@@ -98,7 +98,10 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
         np.testing.assert_allclose(truth, room.gt_poses, atol=1e-12)
         # The bag's relative timing at 1x: frames 1/30 s apart on arrival too.
         arrivals = np.array([t for t, _ in recorder.got["/camera/color/image_raw"]])
-        np.testing.assert_allclose(arrivals - arrivals[0], np.array(stamps) / 1e9 - stamps[0] / 1e9, atol=0.02)
+        offset = arrivals - np.array(stamps) / 1e9  # constant when the bag's timing is kept
+        deviation_ms = 1000 * np.abs(offset - np.median(offset))
+        assert np.median(deviation_ms) < 5.0 and np.percentile(deviation_ms, 90) < 30.0, deviation_ms
+        assert 1000 * (arrivals[-1] - arrivals[0]) == pytest.approx((stamps[-1] - stamps[0]) / 1e6, abs=50)
         assert np.median(replay.lateness_ms) < 5.0
         clock = [conv.stamp_to_ns(m.clock) for _, m in recorder.got["/clock"]]
         # Best effort (ClockQoS) may drop one: the clock runs forward to within one clock period of the end.

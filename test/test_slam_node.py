@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file
+from rosgraph import NodeGraph, check_params_file, start_ns
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -115,9 +114,6 @@ def graphs(context, quick_yaml):
     for graph in made:
         graph.close()
 
-
-def start_ns() -> int:
-    return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789
 
 
 def odometry_pose(msg: Odometry) -> np.ndarray:

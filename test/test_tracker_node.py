@@ -26,7 +26,7 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file
+from rosgraph import NodeGraph, check_params_file, start_ns
 from sensor_msgs.msg import CameraInfo, Image
 
 from hero_slam_core.config import config_path
@@ -134,10 +134,6 @@ def graphs(context):
     for graph in made:
         graph.close()
 
-
-def start_ns() -> int:
-    """Stamps near the wall clock (the node judges stale inputs on its clock), odd nanoseconds."""
-    return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789
 
 
 def position(msg) -> np.ndarray:
