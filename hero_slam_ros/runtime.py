@@ -207,11 +207,13 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     core_log = logging.getLogger("hero_slam_core")
     handler = None
     try:
+        # Before the nodes: they log "ready" lines, and a Ctrl-C that follows one must not land
+        # inside the executor's constructor (rclpy then complains from a half-built __del__).
+        executor = SingleThreadedExecutor()
         nodes = make_nodes()
         handler = RosLogHandler(nodes[0].get_logger())
         core_log.addHandler(handler)
         core_log.setLevel(logging.INFO)
-        executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
         if until is None:
