@@ -261,8 +261,9 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     graph.spin_until(lambda: node.counters["synced"] == 6, "six synchronised frames")
     if drop_backlog:  # settled: frames 1-4 replaced, 5 prepared
         graph.spin_until(lambda: node.counters["dropped_busy"] == 4, "the newest frame prepared")
-    else:  # settled: one prepared, one held by the waiting prepare thread, max_backlog waiting
-        graph.spin_until(lambda: len(node._prepared) == 1 and len(node._pending) == 2, "the queues full")
+    else:  # settled: frames 1-5 are one prepared, one held by the prepare thread, waiting or dropped
+        graph.spin_until(lambda: len(node._prepared) == 1 and len(node._pending) + node.counters["dropped_busy"] == 3,
+                         "the queues full")
     GatedSlam.release.set()
     graph.spin_until(lambda: len(graph.received["odometry"]) + node.counters["dropped_busy"] == 6
                      and node.counters["processed"] == len(graph.received["odometry"]), "every frame accounted for")
@@ -273,8 +274,8 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     if drop_backlog:
         assert kept == [0, 5] and dropped == 4 and node.warnings["backlog"] == 0
     else:
-        assert kept == sorted(kept) and kept[:2] == [0, 1] and kept[-2:] == [4, 5], kept
-        assert 1 <= dropped <= 2 and node.warnings["backlog"] == dropped
+        assert kept == sorted(kept) and kept[0] == 0 and kept[-2:] == [4, 5], kept  # the oldest were dropped
+        assert 1 <= dropped <= 2 and len(kept) + dropped == 6 and node.warnings["backlog"] == dropped
 
 
 class FailingSlam(Slam):
