@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import signal
 import threading
 import time
 from collections import Counter
@@ -207,15 +208,21 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     core_log = logging.getLogger("hero_slam_core")
     handler = None
     try:
-        # Before the nodes: they log "ready" lines, and a Ctrl-C that follows one must not land
-        # inside the executor's constructor (rclpy then complains from a half-built __del__).
-        executor = SingleThreadedExecutor()
-        nodes = make_nodes()
-        handler = RosLogHandler(nodes[0].get_logger())
-        core_log.addHandler(handler)
-        core_log.setLevel(logging.INFO)
-        for node in nodes:
-            executor.add_node(node)
+        # Ctrl-C waits until the nodes are built and spinning: the nodes log "ready" lines, and an
+        # interrupt landing between a node's construction and its assignment to ``nodes`` would
+        # skip its shutdown (outputs unwritten), one inside rclpy's executor constructor makes it
+        # complain from a half-built __del__.
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            executor = SingleThreadedExecutor()
+            nodes = make_nodes()
+            handler = RosLogHandler(nodes[0].get_logger())
+            core_log.addHandler(handler)
+            core_log.setLevel(logging.INFO)
+            for node in nodes:
+                executor.add_node(node)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C is raised now
         if until is None:
             executor.spin()
         else:
