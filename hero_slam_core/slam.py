@@ -126,7 +126,6 @@ class Slam:
             FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed)
             if profile != "rendering" else None
         )
-        warm_up_torch()
         # Guards the field: tracker and mapper iterations never interleave their forward/backward.
         self.lock = threading.Lock()
         self._poses_lock = threading.Lock()  # keyframe poses: written by tracking and mapping, read by viewers
