@@ -5,6 +5,9 @@ The ``ros_domain`` and ``context`` fixtures are in conftest.py; node test module
 ``pytestmark = pytest.mark.usefixtures("ros_domain")`` and subclass :class:`NodeGraph`.
 """
 
+import signal
+import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -83,3 +86,26 @@ def check_params_file(path: Path, node_name: str, specs) -> None:
 def start_ns() -> int:
     """Stamps near the wall clock (the nodes judge stale inputs on their clock), odd nanoseconds."""
     return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789
+
+
+def interrupt_when_ready(process: subprocess.Popen, ready: str, limit_s: float = 90.0) -> tuple[list[str], str]:
+    """Read ``process``'s output until a line contains ``ready`` (or it ends), then Ctrl-C it.
+
+    Returns the lines up to the ready one and the whole output. A process still running after
+    ``limit_s`` is killed, so a hung node cannot hang the suite.
+    """
+    watchdog = threading.Timer(limit_s, process.kill)
+    watchdog.start()
+    try:
+        lines = []
+        for line in process.stdout:
+            lines.append(line)
+            if ready in line:
+                break
+        process.send_signal(signal.SIGINT)
+        rest, _ = process.communicate(timeout=30)
+        return lines, "".join(lines) + rest
+    finally:
+        watchdog.cancel()
+        if process.poll() is None:
+            process.kill()

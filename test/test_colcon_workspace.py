@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
+from rosgraph import interrupt_when_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 COLCON = Path(sys.executable).parent / "colcon"
@@ -80,20 +79,6 @@ def test_ros2_run_starts_and_stops_cleanly(workspace, exe, expect):
            f'print(get_package_prefix("hero_slam_ros"))\')/lib/hero_slam_ros/{exe}" '
            '--ros-args -p device:=cpu')
     process = in_workspace(workspace, run)
-    watchdog = threading.Timer(90, process.kill)
-    watchdog.start()
-    try:
-        lines = []
-        for line in process.stdout:
-            lines.append(line)
-            if expect in line:
-                break
-        assert any(expect in line for line in lines), "".join(lines)
-        process.send_signal(signal.SIGINT)
-        rest, _ = process.communicate(timeout=30)
-        out = "".join(lines) + rest
-        assert process.returncode == 0 and "Traceback" not in out, out
-    finally:
-        watchdog.cancel()
-        if process.poll() is None:
-            process.kill()
+    lines, out = interrupt_when_ready(process, expect)
+    assert any(expect in line for line in lines), out
+    assert process.returncode == 0 and "Traceback" not in out, out

@@ -7,10 +7,8 @@ is spun from the test thread; the node's worker thread maps and publishes.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -23,7 +21,7 @@ from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, start_ns
+from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -297,30 +295,14 @@ def test_shipped_params_file_lists_every_parameter_with_a_comment():
 def test_module_entry_point_exits_cleanly(tmp_path):
     """``python -m hero_slam_ros.mapper``: a bad parameter exits 2 with one line; Ctrl-C exits 0."""
     command = [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu"]
-    bad = subprocess.Popen([*command, "-p", "ba_every:=0"], cwd=ROOT, stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True)
     good = subprocess.Popen([*command, "-p", f"save_dir:={tmp_path}"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    watchdog = threading.Timer(90, good.kill)
-    watchdog.start()
-    try:
-        out, _ = bad.communicate(timeout=60)
-        assert bad.returncode == 2 and "parameter 'ba_every'" in out and "Traceback" not in out, out
-        lines = []
-        for line in good.stdout:
-            lines.append(line)
-            if "mapped on cpu" in line:
-                break
-        good.send_signal(signal.SIGINT)
-        rest, _ = good.communicate(timeout=30)
-        out = "".join(lines) + rest
-        assert good.returncode == 0 and "Traceback" not in out, out
-        assert list(tmp_path.iterdir()) == []  # no keyframes: nothing to save
-    finally:
-        watchdog.cancel()
-        for process in (bad, good):
-            if process.poll() is None:
-                process.kill()
+    bad = subprocess.run([*command, "-p", "ba_every:=0"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, timeout=60)
+    _, out = interrupt_when_ready(good, "mapped on cpu")
+    assert bad.returncode == 2 and "parameter 'ba_every'" in bad.stdout and "Traceback" not in bad.stdout, bad.stdout
+    assert good.returncode == 0 and "Traceback" not in out, out
+    assert list(tmp_path.iterdir()) == []  # no keyframes: nothing to save
 
 
 def test_maps_the_keyframes_of_a_tracker_node(context, tmp_path):

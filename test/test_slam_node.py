@@ -6,10 +6,8 @@ spin on one executor as ``hero-slam-slam`` runs them.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -22,7 +20,7 @@ from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, start_ns
+from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -215,30 +213,15 @@ def test_parameters_reach_their_node_and_the_params_file_lists_both(context, qui
 def test_module_entry_point_exits_cleanly(tmp_path):
     """``python -m hero_slam_ros.slam``: a bad parameter exits 2 with one line; Ctrl-C exits 0."""
     command = [sys.executable, "-m", "hero_slam_ros.slam", "--ros-args"]
-    bad = subprocess.Popen([*command, "-p", "device:=cpu", "-p", "mesh_period_s:=-1.0"], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # The later argument wins: the file's device (auto) first, then -p device:=cpu.
     good = subprocess.Popen([*command, "--params-file", str(ROOT / "config" / "slam.yaml"), "-p", "device:=cpu",
                              "-p", f"save_dir:={tmp_path}"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    watchdog = threading.Timer(90, good.kill)
-    watchdog.start()
-    try:
-        out, _ = bad.communicate(timeout=60)
-        assert bad.returncode == 2 and "parameter 'mesh_period_s'" in out and "Traceback" not in out, out
-        lines = []
-        for line in good.stdout:
-            lines.append(line)
-            if "the tracker's map (in-process)" in line:
-                break
-        assert any("profile hybrid on cpu" in line for line in lines), lines
-        good.send_signal(signal.SIGINT)
-        rest, _ = good.communicate(timeout=30)
-        out = "".join(lines) + rest
-        assert good.returncode == 0 and "Traceback" not in out, out
-        assert list(tmp_path.iterdir()) == []
-    finally:
-        watchdog.cancel()
-        for process in (bad, good):
-            if process.poll() is None:
-                process.kill()
+    bad = subprocess.run([*command, "-p", "device:=cpu", "-p", "mesh_period_s:=-1.0"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60)
+    lines, out = interrupt_when_ready(good, "the tracker's map (in-process)")
+    assert bad.returncode == 2 and "parameter 'mesh_period_s'" in bad.stdout and "Traceback" not in bad.stdout, \
+        bad.stdout
+    assert any("profile hybrid on cpu" in line for line in lines), lines
+    assert good.returncode == 0 and "Traceback" not in out, out
+    assert list(tmp_path.iterdir()) == []

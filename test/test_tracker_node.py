@@ -8,7 +8,6 @@ executor is spun from the test thread; the node's worker thread tracks and publi
 from __future__ import annotations
 
 import itertools
-import signal
 import subprocess
 import sys
 import threading
@@ -26,7 +25,7 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, start_ns
+from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
 from sensor_msgs.msg import CameraInfo, Image
 
 from hero_slam_core.config import config_path
@@ -519,28 +518,12 @@ def test_core_configuration_errors_name_the_file(context, tmp_path):
 def test_module_entry_point_exits_cleanly(tmp_path):
     """``python -m hero_slam_ros.tracker``: a bad parameter exits 2 with one line; Ctrl-C exits 0."""
     command = [sys.executable, "-m", "hero_slam_ros.tracker", "--ros-args", "-p", "device:=cpu"]
-    bad = subprocess.Popen([*command, "-p", "profile:=fast"], cwd=ROOT, stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT, text=True)
     good = subprocess.Popen([*command, "-p", f"trajectory_path:={tmp_path / 't.txt'}"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    watchdog = threading.Timer(90, good.kill)  # reading good.stdout below must not hang the suite
-    watchdog.start()
-    try:
-        out, _ = bad.communicate(timeout=60)
-        assert bad.returncode == 2, out
-        assert "parameter 'profile': 'fast' is not one of" in out and "Traceback" not in out
-        lines = []
-        for line in good.stdout:  # wait until it is up
-            lines.append(line)
-            if "profile feature_metric on cpu" in line:
-                break
-        good.send_signal(signal.SIGINT)
-        rest, _ = good.communicate(timeout=30)
-        out = "".join(lines) + rest
-        assert good.returncode == 0, out
-        assert "Traceback" not in out and "no tracked frames" in out
-    finally:
-        watchdog.cancel()
-        for process in (bad, good):
-            if process.poll() is None:
-                process.kill()
+    bad = subprocess.run([*command, "-p", "profile:=fast"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, timeout=60)
+    _, out = interrupt_when_ready(good, "profile feature_metric on cpu")
+    assert bad.returncode == 2, bad.stdout
+    assert "parameter 'profile': 'fast' is not one of" in bad.stdout and "Traceback" not in bad.stdout
+    assert good.returncode == 0, out
+    assert "Traceback" not in out and "no tracked frames" in out
