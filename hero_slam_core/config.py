@@ -100,6 +100,14 @@ class TrackingConfig:
     # Relocalisation after a lost frame: recent keyframes tried, inliers a match needs.
     relocalisation_keyframes: int = 10
     relocalisation_min_inliers: int = 30
+    # Frame-to-keyframe tracking (profiles with features): the warping reference stays while a
+    # frame keeps at least this share of the verified matches the reference's first tracked
+    # frame had; the frame that falls below becomes the next reference. Drift then accumulates
+    # only when the reference changes. 1 = always the newest frame (frame to frame).
+    reference_keep_inliers: float = 0.7
+    # Levenberg-Marquardt steps on the warping residuals before the loss iterations (0 = none);
+    # see tracking/gauss_newton.py.
+    gauss_newton_iterations: int = 4
 
 
 @dataclass
@@ -144,6 +152,13 @@ class WarpingConfig:
     huber_px: float = 2.0
     occlusion_threshold: float = 0.05  # relative depth disagreement that marks a patch occluded
     normal_step: int = 2  # pixels between the depth samples a normal is estimated from
+    # Levenberg-Marquardt refinement (tracking.gauss_newton_iterations): the noise sigma that
+    # scales each residual family (colour 0-1 after removing each patch's mean; depth relative to
+    # the patch's depth; keypoints in pixels at their pyramid level) and a Huber threshold.
+    gn_sigma_rgb: float = 0.01
+    gn_sigma_depth: float = 0.01
+    gn_sigma_kp_px: float = 1.0
+    gn_huber: float = 2.0
 
 
 @dataclass

@@ -148,6 +148,7 @@ class Slam:
             self.tracker: Tracker | None = None
             self._initialised = False
             self._reference: PosedView | None = None
+            self._reference_support: int | None = None  # inliers of the first frame tracked against it
             self.relocaliser = (
                 Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
                             self.cfg.tracking.relocalisation_min_inliers)
@@ -244,12 +245,12 @@ class Slam:
             self._record(frame.index, frame.timestamp, pose, keyframe=True)
             self._remember(pose)
             if features is not None:
-                self._keep_reference(device_frame, frame, features, pose, keyframe=True)
+                self._keep_reference(device_frame, frame, features, pose, keyframe=True, tracked_against=None)
             return FrameResult(frame.index, frame.timestamp, start_pose, "init", is_keyframe=True, quality=1.0,
                                timings_ms={"map_ms": init_ms})
 
         start = time.perf_counter()
-        result, message = self._track(device_frame, features)
+        result, message, tracked_against = self._track(device_frame, features)
         track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
         if message:
@@ -266,7 +267,8 @@ class Slam:
         if result.state == "lost":
             self._before_last_pose = None  # no velocity from a lost frame: it would compound the error
         elif features is not None:
-            self._keep_reference(device_frame, frame, features, result.pose, keyframe=is_keyframe)
+            self._keep_reference(device_frame, frame, features, result.pose, is_keyframe, tracked_against,
+                                 result.inliers or 0)
         map_ms = 0.0
         if is_keyframe or run_mapping:
             if is_keyframe:
@@ -286,8 +288,10 @@ class Slam:
             timings_ms={"track_ms": track_ms, "map_ms": map_ms}, message=message,
         )
 
-    def _track(self, frame: DeviceFrame, features) -> tuple[TrackingResult, str]:
-        """Track from the motion-model and feature-based candidates; relocalise when lost."""
+    def _track(self, frame: DeviceFrame, features) -> tuple[TrackingResult, str, int | None]:
+        """Track from the motion-model and feature-based candidates; relocalise when lost.
+
+        Also returns the frame id of the view the warping losses compared against (None: none)."""
         association = None
         if features is not None and self._reference is not None:
             association = self.association.associate(self._reference, features)
@@ -301,8 +305,9 @@ class Slam:
                 candidates.append(constant_velocity_guess(self._last_pose, self._before_last_pose))
             candidates.append(self._last_pose.clone())
         result = self.tracker.track(frame, candidates, self._context(association, features))
+        against = association.view.frame_id if association is not None else None
         if result.state == "ok" or self.relocaliser is None:
-            return result, ""
+            return result, "", against
         # Weak or lost: a recent keyframe may explain this frame better than the last one does
         # (a jump back to a known place, or the last frame was a poor reference).
         exclude = self._reference.frame_id if self._reference is not None else None
@@ -315,8 +320,9 @@ class Slam:
                 retry.state == result.state and (retry.inliers or 0) > have
             ):
                 self.relocalisations += 1
-                return retry, f"relocalised against keyframe {found.view.frame_id} ({retry.inliers} inliers)"
-        return result, "tracking lost" if result.state == "lost" else ""
+                message = f"relocalised against keyframe {found.view.frame_id} ({retry.inliers} inliers)"
+                return retry, message, found.view.frame_id
+        return result, "tracking lost" if result.state == "lost" else "", against
 
     def _context(self, association: Association | None, features) -> TrackingContext:
         if association is None:
@@ -326,11 +332,22 @@ class Slam:
             correspondences=association.correspondences, features=features,
         )
 
-    def _keep_reference(self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool) -> None:
-        """The newest well-tracked frame is the next frame's reference; keyframes also serve relocalisation."""
-        self._reference = PosedView(frame, features, raw.depth, pose.detach())
+    def _keep_reference(
+        self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
+        tracked_against: int | None, inliers: int = 0,
+    ) -> None:
+        """Keep the reference while this frame still shared enough verified matches with it, else
+        make this (tracked) frame the next one's reference; keyframes also serve relocalisation."""
+        view = PosedView(frame, features, raw.depth, pose.detach())
         if keyframe:
-            self.relocaliser.add(self._reference)
+            self.relocaliser.add(view)
+        keep = self.cfg.tracking.reference_keep_inliers
+        if self._reference is not None and tracked_against == self._reference.frame_id and keep < 1:
+            if self._reference_support is None:
+                self._reference_support = inliers
+            if inliers >= keep * self._reference_support:
+                return
+        self._reference, self._reference_support = view, None
 
     def _remember(self, pose: torch.Tensor) -> None:
         """The motion model's last two poses."""

@@ -106,7 +106,7 @@ def test_build_config_stacks_dataset_cpu_profile_user_then_overrides(tmp_path):
     assert cfg.tracking.n_pixels == 256  # cpu.yaml (auto resolves to the CPU here)
     profile = profile_settings("feature_metric")
     assert cfg.tracking.profile == "feature_metric"
-    assert cfg.tracking.lr_rotation == profile[("tracking", "lr_rotation")] != 0.01  # the profile over the dataset
+    assert cfg.features.max_keypoints == profile[("features", "max_keypoints")] != 1000  # the profile over the defaults
     assert cfg.tracking.iterations == 7  # the user's file wins over the profile
     assert cfg.warping.losses == ["kp"]  # --losses wins over the user's file
 

@@ -23,10 +23,16 @@ from hero_slam_core.features.orb import OrbFrontEnd
 from hero_slam_core.features.verification import verify_matches
 from hero_slam_core.field import SceneField
 from hero_slam_core.frames import DeviceFrame
-from hero_slam_core.geometry import PinholeCamera, pose_from_params, update_pose
+from hero_slam_core.geometry import (
+    PinholeCamera,
+    pose_from_params,
+    se3_exp,
+    update_pose,
+)
 from hero_slam_core.keyframes import KeyframeDatabase
 from hero_slam_core.mapping.bounds import bounds_from_frames
 from hero_slam_core.mapping.mapper import Mapper
+from hero_slam_core.tracking.gauss_newton import refine_pose
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker
 from hero_slam_core.tracking.warping import WarpingTerm
@@ -72,7 +78,8 @@ def perturbed(truth, scale: float = 1.0) -> torch.Tensor:
 
 
 def track(terms, frame, context, start, iterations: int, lr: float):
-    cfg = TrackingConfig(iterations=iterations, lr_rotation=lr, lr_translation=lr)
+    """Adam on the losses alone (no Levenberg-Marquardt start): what these tests examine is the gradient."""
+    cfg = TrackingConfig(iterations=iterations, lr_rotation=lr, lr_translation=lr, gauss_newton_iterations=0)
     return Tracker(cfg, terms, threading.Lock()).track(frame, [start], context)
 
 
@@ -197,3 +204,67 @@ def test_occluded_patches_are_masked_out():
     clean, _ = room_patch_term(WarpingConfig(losses=["rgb"]))
     assert losses[0.05] < 2 * float(clean.losses(CUR_POSE)["w_rgb"]) + 1e-3
     assert losses[1e6] > 5 * losses[0.05]
+
+
+# ------------------------------------------------- Levenberg-Marquardt residuals
+
+def numeric_jacobian(term: WarpingTerm, pose: torch.Tensor, eps: float) -> torch.Tensor:
+    """Central differences of the residual rows under ``pose @ exp(xi)``, column by column."""
+    columns = []
+    for k in range(6):
+        step = torch.zeros(6)
+        step[k] = eps
+        plus, minus = term.linearise(pose @ se3_exp(step)), term.linearise(pose @ se3_exp(-step))
+        assert len(plus.residuals) == len(minus.residuals)
+        columns.append((plus.residuals - minus.residuals) / (2 * eps))
+    return torch.stack(columns, dim=1)
+
+
+@pytest.mark.parametrize("loss", ["rgb", "depth"])
+def test_patch_residual_jacobians_match_finite_differences(loss):
+    """On exact renders (smooth images) the analytic Jacobian of each patch residual family
+    agrees with central differences in every pose direction."""
+    term, _ = room_patch_term(WarpingConfig(losses=[loss]))
+    pose = update_pose(CUR_POSE, torch.tensor([0.002, -0.001, 0.001]), torch.tensor([0.003, 0.002, -0.002]))
+    analytic = term.linearise(pose).jacobian
+    numeric = numeric_jacobian(term, pose, 1e-4)
+    cosine = torch.nn.functional.cosine_similarity(analytic, numeric, dim=0)
+    assert bool((cosine > 0.98).all()), cosine
+
+
+def test_keypoint_residual_jacobian_matches_finite_differences():
+    frame, context, truth = warping_context("tum_case_2")
+    term = WarpingTerm(WarpingConfig(losses=["kp"]), torch.Generator().manual_seed(0))
+    assert term.prepare(frame, context)
+    pose = perturbed(truth, 0.1)
+    analytic, numeric = term.linearise(pose).jacobian, numeric_jacobian(term, pose, 1e-3)
+    assert float((analytic - numeric).norm() / numeric.norm()) < 0.01
+
+
+def test_levenberg_marquardt_converges_on_exact_frames():
+    """From about 1 cm and 0.4 degrees off, a few steps on the patch residuals of exact renders
+    land within a millimetre, and the robust cost never rises."""
+    term, _ = room_patch_term(WarpingConfig(losses=["rgb", "depth"]))
+    start = update_pose(CUR_POSE, torch.tensor([0.004, -0.005, 0.003]), torch.tensor([0.006, -0.005, 0.006]))
+    refined, accepted = refine_pose(start, term.linearise, 8)
+    t0, r0 = pose_error(start, CUR_POSE)
+    t1, r1 = pose_error(refined, CUR_POSE)
+    assert t0 > 0.9 and accepted >= 2
+    assert t1 < 0.1 and r1 < 0.05, (t1, r1)
+    assert term.linearise(refined).cost() < term.linearise(start).cost()
+
+
+@pytest.mark.parametrize("pair_id", PAIR_IDS)
+def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
+    """What the tracker does: Levenberg-Marquardt from the verified PnP pose, then one loss
+    evaluation; on the TUM pairs the result is within the issue's 1 cm / 1 degree."""
+    frame, context, truth = warping_context(pair_id)
+    ref_pose = context.reference_pose
+    verified = ref_pose @ torch.as_tensor(np.linalg.inv(context.correspondences.relative), dtype=torch.float32)
+    term = WarpingTerm(WarpingConfig(), torch.Generator().manual_seed(0))
+    cfg = TrackingConfig(iterations=1, gauss_newton_iterations=4)
+    result = Tracker(cfg, [term], threading.Lock()).track(frame, [verified], context)
+    t1, r1 = pose_error(result.pose, truth)
+    limit = 1.0 if pair_id.startswith("tum") else 2.5  # 3DMatch: unregistered colour/depth (see above)
+    assert t1 < limit and r1 < 1.0, (t1, r1)
+    assert result.state == "ok"

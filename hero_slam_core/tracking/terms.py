@@ -21,6 +21,7 @@ from ..frames import DeviceFrame, sample_pixels
 from ..geometry import pixel_directions
 from ..losses import rendering_losses
 from ..rendering import rays_from_directions, render_rays
+from .gauss_newton import Linearisation
 
 
 @dataclass
@@ -50,6 +51,11 @@ class TrackingTerm(abc.ABC):
     @abc.abstractmethod
     def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         """Weighted loss terms at camera-to-world ``pose`` (4, 4); keys are reported per term."""
+
+    def linearise(self, pose: torch.Tensor) -> Linearisation | None:
+        """Residual rows for the Levenberg-Marquardt refinement; terms without a residual form
+        (the rendering losses) take part through ``losses`` only."""
+        return None
 
 
 class RenderingTerm(TrackingTerm):

@@ -10,6 +10,7 @@ import torch
 from ..config import TrackingConfig
 from ..frames import DeviceFrame
 from ..geometry import invert_pose, orthonormalise, update_pose
+from .gauss_newton import Linearisation, refine_pose
 from .quality import TrackingQuality
 from .terms import TrackingContext, TrackingTerm
 
@@ -58,6 +59,11 @@ class Tracker:
         initial_pose = candidates[0]
         if len(candidates) > 1:
             initial_pose = min(candidates, key=lambda pose: self._loss_at(active, pose))
+        if self.cfg.gauss_newton_iterations:
+            initial_pose, _ = refine_pose(
+                initial_pose, lambda pose: Linearisation.concatenate([term.linearise(pose) for term in active]),
+                self.cfg.gauss_newton_iterations,
+            )
         device = initial_pose.device
         rot = torch.zeros(3, device=device, requires_grad=True)
         trans = torch.zeros(3, device=device, requires_grad=True)

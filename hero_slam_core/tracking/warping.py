@@ -26,6 +26,7 @@ from ..config import WarpingConfig
 from ..frames import DeviceFrame
 from ..geometry import invert_pose, pixel_directions, project
 from ..losses import masked_mean, patch_dissimilarity
+from .gauss_newton import Linearisation, point_jacobian, projection_jacobian
 from .terms import TrackingContext, TrackingTerm
 
 _MIN_KEYPOINTS = 6
@@ -48,20 +49,34 @@ def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch
     return out[0, :, 0].T.reshape(*u.shape, c)
 
 
-def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear depth at pixel positions and whether all four neighbours have depth (a blend
-    with a missing pixel is no measurement); differentiable in ``u``, ``v``."""
-    h, w = depth.shape
+def _bilinear_corners(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """The four neighbours (..., C) of an (H, W, C) image around each position and the fractions."""
+    h, w = image.shape[:2]
     u = u.clamp(0, w - 1)
     v = v.clamp(0, h - 1)
     u0 = u.detach().floor().clamp(max=w - 2).long()
     v0 = v.detach().floor().clamp(max=h - 2).long()
-    fu, fv = u - u0, v - v0
-    d00, d01 = depth[v0, u0], depth[v0, u0 + 1]
-    d10, d11 = depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
+    corners = image[v0, u0], image[v0, u0 + 1], image[v0 + 1, u0], image[v0 + 1, u0 + 1]
+    return corners, (u - u0)[..., None], (v - v0)[..., None]
+
+
+def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear depth at pixel positions and whether all four neighbours have depth (a blend
+    with a missing pixel is no measurement); differentiable in ``u``, ``v``."""
+    (d00, d01, d10, d11), fu, fv = _bilinear_corners(depth[..., None], u, v)
     value = (d00 * (1 - fu) + d01 * fu) * (1 - fv) + (d10 * (1 - fu) + d11 * fu) * fv
     valid = (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
-    return value, valid
+    return value[..., 0], valid[..., 0]
+
+
+def sample_with_gradient(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """Bilinear values of an (H, W, C) image at positions (...) and their derivatives in u and
+    v, each (..., C): what a Gauss-Newton step linearises the warped image with."""
+    (i00, i01, i10, i11), fu, fv = _bilinear_corners(image, u, v)
+    value = (i00 * (1 - fu) + i01 * fu) * (1 - fv) + (i10 * (1 - fu) + i11 * fu) * fv
+    d_u = (i01 - i00) * (1 - fv) + (i11 - i10) * fv
+    d_v = (i10 - i00) * (1 - fu) + (i11 - i01) * fu
+    return value, d_u, d_v
 
 
 def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -211,27 +226,88 @@ class WarpingTerm(TrackingTerm):
                 out["w_depth"] = self.cfg.depth * torch.stack(depth_terms).mean()
         return out
 
-    def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
+    def _project_patch(self, patch, rotation, translation):
+        """A patch warped into the current frame at the relative pose: plane points there, their
+        pixels, the depth measured there, the patch's own moved depths, and per-patch visibility.
+
+        Visible: inside the image, on valid depth, and every pixel's depth agrees with what the
+        current frame measures there (a patch straddling an occluding edge is dropped). The depth
+        tests are decided at one pose and kept while the pose stays near it (see
+        _refresh_visibility), so the losses are smooth functions of the pose between refreshes.
+        """
         frame = self._frame
         h, w = frame.depth.shape
-        u, v, z = project(frame.camera, patch["plane_points"] @ rotation.T + translation)  # (N, P)
+        moved_plane = patch["plane_points"] @ rotation.T + translation
+        u, v, z = project(frame.camera, moved_plane)  # (N, P)
         inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
         seen_depth, seen_valid = sample_depth(frame.depth, u, v)
-        moved_z = (patch["measured_points"] @ rotation.T + translation)[..., 2]
-        scale = patch["scale"][:, None]
-        # Visible: inside the image, on valid depth, and every pixel's depth agrees with what
-        # the current frame measures there (a patch straddling an occluding edge is dropped).
-        # The depth tests are decided at one pose and kept while the pose stays near it (see
-        # _refresh_visibility), so the loss is a smooth function of the pose between refreshes.
+        moved_measured = patch["measured_points"] @ rotation.T + translation
         if "consistent" not in patch:
+            moved_z = moved_measured[..., 2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
             patch["consistent"] = (agree & patch["measured_valid"] & seen_valid.all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
+        return moved_plane, u, v, seen_depth, moved_measured, visible
 
-        colour = sample_image(frame.color, u, v)
+    def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
+        _, u, v, seen_depth, moved_measured, visible = self._project_patch(patch, rotation, translation)
+        scale = patch["scale"][:, None]
+        colour = sample_image(self._frame.color, u, v)
         rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), visible)
         depth = patch_dissimilarity(
-            (moved_z / scale)[..., None], (seen_depth / scale)[..., None], self.cfg.ssim_alpha, _DEPTH_C1, _DEPTH_C2
+            (moved_measured[..., 2] / scale)[..., None], (seen_depth / scale)[..., None], self.cfg.ssim_alpha,
+            _DEPTH_C1, _DEPTH_C2,
         )
         return rgb, masked_mean(depth, visible)
 
+    # --------------------------------------------------- Gauss-Newton residuals
+    def linearise(self, pose: torch.Tensor) -> Linearisation | None:
+        """The warping losses' residuals at ``pose``: keypoint reprojection (pixels), colour of
+        the plane-warped patches less each patch's mean (SSIM is blind to a brightness offset,
+        and so is this), and the patches' moved depth against the depth measured where they land."""
+        if not self._ready:
+            return None
+        self._refresh_visibility(pose)
+        relative = invert_pose(pose) @ self._ref_pose
+        rotation, translation = relative[:3, :3], relative[:3, 3]
+        camera = self._frame.camera
+        parts = []
+        if self._kp is not None and "kp" in self.enabled:
+            points, target, sigma = self._kp
+            moved = points @ rotation.T + translation
+            u, v, z = project(camera, moved)
+            d_u, d_v = projection_jacobian(camera.fx, camera.fy, moved)
+            moves = point_jacobian(moved)
+            scale = (sigma * self.cfg.gn_sigma_kp_px)[:, None]
+            ahead = z > 0
+            parts.append(Linearisation(
+                torch.cat([((u - target[:, 0]) / scale[:, 0])[ahead], ((v - target[:, 1]) / scale[:, 0])[ahead]]),
+                torch.cat([((d_u[:, None] @ moves)[:, 0] / scale)[ahead], ((d_v[:, None] @ moves)[:, 0] / scale)[ahead]]),
+                self.cfg.gn_huber,
+            ))
+        for patch in self._patches if self.enabled & {"rgb", "depth"} else ():
+            moved_plane, u, v, _, moved_measured, visible = self._project_patch(patch, rotation, translation)
+            if not visible.any():
+                continue
+            d_u, d_v = projection_jacobian(camera.fx, camera.fy, moved_plane[visible])
+            moves = point_jacobian(moved_plane[visible])  # (N, P, 3, 6)
+            pixel_u, pixel_v = (d_u[..., None, :] @ moves)[..., 0, :], (d_v[..., None, :] @ moves)[..., 0, :]  # (N, P, 6)
+            u, v = u[visible], v[visible]
+            if "rgb" in self.enabled:
+                colour, g_u, g_v = sample_with_gradient(self._frame.color, u, v)  # (N, P, C)
+                reference = patch["colour"][visible]
+                residual = (colour - colour.mean(1, keepdim=True)) - (reference - reference.mean(1, keepdim=True))
+                jacobian = g_u[..., None] * pixel_u[..., None, :] + g_v[..., None] * pixel_v[..., None, :]
+                jacobian = jacobian - jacobian.mean(1, keepdim=True)
+                parts.append(Linearisation(
+                    residual.reshape(-1) / self.cfg.gn_sigma_rgb, jacobian.reshape(-1, 6) / self.cfg.gn_sigma_rgb,
+                    self.cfg.gn_huber,
+                ))
+            if "depth" in self.enabled:
+                seen, g_u, g_v = sample_with_gradient(self._frame.depth[..., None], u, v)
+                scale = patch["scale"][visible][:, None] * self.cfg.gn_sigma_depth
+                moved_z_jacobian = point_jacobian(moved_measured[visible])[..., 2, :]
+                residual = (moved_measured[visible][..., 2] - seen[..., 0]) / scale
+                jacobian = (moved_z_jacobian - g_u * pixel_u - g_v * pixel_v) / scale[..., None]
+                parts.append(Linearisation(residual.reshape(-1), jacobian.reshape(-1, 6), self.cfg.gn_huber))
+        return Linearisation.concatenate(parts)
