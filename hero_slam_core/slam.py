@@ -30,7 +30,7 @@ from .frames import DeviceFrame
 from .geometry import PinholeCamera
 from .keyframes import KeyframeDatabase
 from .mapping.bounds import configured_bounds
-from .mapping.export import keyframe_cloud
+from .mapping.export import MeshSource, keyframe_cloud
 from .mapping.map_builder import initialise_map, map_mesh
 from .mapping.mapper import Mapper
 from .tracking.correspondence import (
@@ -442,7 +442,8 @@ class Slam:
         with self.lock:
             if self.field is None or not self._initialised:
                 return trimesh.Trimesh()
-            return map_mesh(self.cfg, self.field, self.bounds, self.keyframes, self.device, voxel)
+            source = MeshSource.capture(self.field, self.bounds, self.keyframes)
+        return map_mesh(self.cfg, source, self.device, voxel)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray]:
         """Coloured points of the stored keyframe pixels at their refined poses (none without a field)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -65,6 +66,30 @@ def test_keyframe_poses_stay_near_ground_truth_after_bundle_adjustment(built, ro
     np.testing.assert_allclose(stamps, [room[i].timestamp for i in KEYFRAMES])
     np.testing.assert_allclose(trajectory, np.stack([poses[i] for i in KEYFRAMES]))
     assert builder.newest_stamp() == pytest.approx(room[10].timestamp)
+
+
+def test_mesh_extraction_holds_the_map_lock_only_for_the_copy(built):
+    """Marching cubes runs on a copy of the field: another thread (tracking or bundle
+    adjustment in the slam process) gets the lock within a small part of the extraction time."""
+    builder, _ = built
+    waits, done = [], threading.Event()
+
+    def contend():
+        while not done.is_set():
+            start = time.perf_counter()
+            with builder.lock:
+                waits.append(time.perf_counter() - start)
+            time.sleep(0.002)
+
+    contender = threading.Thread(target=contend)
+    start = time.perf_counter()
+    contender.start()
+    mesh = builder.mesh(voxel=0.03)
+    extraction = time.perf_counter() - start
+    done.set()
+    contender.join()
+    assert len(mesh.faces) > 1000
+    assert len(waits) > 10 and max(waits) < 0.25 * extraction, (max(waits), extraction)
 
 
 def test_mesh_and_cloud_lie_on_the_generators_surfaces(built, surface):

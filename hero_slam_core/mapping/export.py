@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -10,6 +12,7 @@ import trimesh
 from skimage.measure import marching_cubes
 
 from ..evaluation.mesh_metrics import visible_mask
+from ..geometry import PinholeCamera
 from ..keyframes import KeyframeDatabase
 from ..rendering import rays_from_directions
 
@@ -27,21 +30,38 @@ def _query(fn, points: np.ndarray, device: torch.device) -> list[np.ndarray]:
     return outputs
 
 
-def extract_mesh(
-    field,
-    bounds: np.ndarray,
-    voxel: float,
-    keyframes: KeyframeDatabase | None,
-    device: torch.device,
-    cull_tolerance: float = 0.1,
-) -> trimesh.Trimesh:
-    """Marching cubes of the SDF over ``bounds``, coloured by the colour decoder.
+@dataclass
+class MeshSource:
+    """A copy of the field and of the keyframes' culling views, taken under the map's lock, so
+    that marching cubes (seconds on a CPU) runs without holding it: tracking and bundle
+    adjustment in other threads wait only for the copy."""
+
+    field: torch.nn.Module
+    bounds: np.ndarray
+    cull_poses: np.ndarray | None  # (K, 4, 4) keyframe camera-to-world; None: no culling
+    cull_camera: PinholeCamera | None
+    cull_depths: list[np.ndarray]
+
+    @classmethod
+    def capture(cls, field: torch.nn.Module, bounds: np.ndarray, keyframes: KeyframeDatabase | None) -> MeshSource:
+        """Call under the lock that guards ``field`` and ``keyframes``."""
+        field_copy = copy.deepcopy(field)
+        if keyframes is None or not len(keyframes):
+            return cls(field_copy, np.array(bounds, dtype=np.float64), None, None, [])
+        return cls(
+            field_copy, np.array(bounds, dtype=np.float64), keyframes.poses.cpu().numpy().astype(np.float64),
+            keyframes.cull_camera(), [d.cpu().numpy() for d in keyframes.cull_depths],
+        )
+
+
+def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_tolerance: float = 0.1) -> trimesh.Trimesh:
+    """Marching cubes of the SDF over the bounds, coloured by the colour decoder.
 
     Faces with a vertex that no keyframe observed (outside every frustum, or far behind the
     observed surface) are removed: the field is unconstrained there and its zero level set is
     noise, not geometry.
     """
-    bounds = np.asarray(bounds, dtype=np.float64)
+    field, bounds = source.field, source.bounds
     axes = [np.arange(lo, hi + 0.5 * voxel, voxel) for lo, hi in bounds]
     shape = tuple(len(a) for a in axes)
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
@@ -51,11 +71,8 @@ def extract_mesh(
         return trimesh.Trimesh()
     verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(voxel,) * 3)
     verts = verts + bounds[:, 0]
-    if keyframes is not None and len(keyframes):
-        seen = visible_mask(
-            verts, keyframes.poses.cpu().numpy().astype(np.float64), keyframes.cull_camera(),
-            [d.cpu().numpy() for d in keyframes.cull_depths], tolerance=cull_tolerance,
-        )
+    if source.cull_poses is not None:
+        seen = visible_mask(verts, source.cull_poses, source.cull_camera, source.cull_depths, tolerance=cull_tolerance)
         faces = faces[seen[faces].all(axis=1)]
     if len(faces) == 0:
         log.warning("no observed surface in the field yet; the mesh is empty")

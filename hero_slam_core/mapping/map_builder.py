@@ -32,7 +32,7 @@ from ..frames import DeviceFrame
 from ..geometry import PinholeCamera
 from ..keyframes import KeyframeDatabase
 from .bounds import bounds_from_frames, configured_bounds
-from .export import extract_mesh, keyframe_cloud
+from .export import MeshSource, extract_mesh, keyframe_cloud
 from .mapper import Mapper
 
 log = logging.getLogger(__name__)
@@ -76,11 +76,11 @@ def initialise_map(
     return MapState(np.asarray(bounds, dtype=np.float64), field, mapper, loss)
 
 
-def map_mesh(cfg: SlamConfig, field, bounds: np.ndarray, keyframes: KeyframeDatabase | None,
-             device: torch.device, voxel: float | None = None):
+def map_mesh(cfg: SlamConfig, source: MeshSource, device: torch.device, voxel: float | None = None):
     """Slam's mesh: marching cubes at ``voxel`` (default ``output.mesh_voxel``), culled to what
-    the keyframes saw with a tolerance of twice the truncation (at least 5 cm). Call under the lock."""
-    return extract_mesh(field, bounds, voxel or cfg.output.mesh_voxel, keyframes, device,
+    the keyframes saw with a tolerance of twice the truncation (at least 5 cm). Needs no lock:
+    ``source`` is a copy (:meth:`MeshSource.capture`, taken under the lock)."""
+    return extract_mesh(source, voxel or cfg.output.mesh_voxel, device,
                         cull_tolerance=max(0.05, 2 * cfg.render.truncation))
 
 
@@ -231,7 +231,8 @@ class MapBuilder:
         with self.lock:
             if self.field is None:
                 return trimesh.Trimesh()
-            return map_mesh(self.cfg, self.field, self.bounds, self.keyframes, self.device, voxel)
+            source = MeshSource.capture(self.field, self.bounds, self.keyframes)
+        return map_mesh(self.cfg, source, self.device, voxel)
 
     def cloud(self) -> tuple[np.ndarray, np.ndarray]:
         """Points (N, 3) and colours (N, 3, float [0, 1]) of the stored keyframe pixels at their refined poses."""
