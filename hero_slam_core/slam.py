@@ -149,6 +149,7 @@ class Slam:
             self._initialised = False
             self._reference: PosedView | None = None
             self._reference_support: int | None = None  # inliers of the first frame tracked against it
+            self._supported: PosedView | None = None  # newest frame that kept the reference
             self.relocaliser = (
                 Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
                             self.cfg.tracking.relocalisation_min_inliers)
@@ -172,6 +173,11 @@ class Slam:
     @property
     def initialised(self) -> bool:
         return self._initialised
+
+    @property
+    def reference_frame_id(self) -> int | None:
+        """Frame id of the view the next frame's warping losses compare against (None: none yet)."""
+        return self._reference.frame_id if self._reference is not None else None
 
     def _initialise(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
         terms: list[TrackingTerm] = []
@@ -336,8 +342,12 @@ class Slam:
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
         tracked_against: int | None, inliers: int = 0,
     ) -> None:
-        """Keep the reference while this frame still shared enough verified matches with it, else
-        make this (tracked) frame the next one's reference; keyframes also serve relocalisation."""
+        """Keep the reference while this frame still shares enough verified matches with it.
+
+        Once a frame falls below, the newest frame that still had that support becomes the
+        reference (its pose is the better one: the frame that fell below is already seen from
+        further away), or this frame when there is none. Keyframes also serve relocalisation.
+        """
         view = PosedView(frame, features, raw.depth, pose.detach())
         if keyframe:
             self.relocaliser.add(view)
@@ -346,8 +356,12 @@ class Slam:
             if self._reference_support is None:
                 self._reference_support = inliers
             if inliers >= keep * self._reference_support:
+                self._supported = view
                 return
-        self._reference, self._reference_support = view, None
+            if self._supported is not None:
+                self._reference, self._reference_support, self._supported = self._supported, None, None
+                return
+        self._reference, self._reference_support, self._supported = view, None, None
 
     def _remember(self, pose: torch.Tensor) -> None:
         """The motion model's last two poses."""

@@ -225,6 +225,29 @@ def test_feature_metric_trajectory_accuracy(feature_metric_run, room):
     assert np.linalg.norm(poses[-1, :3, 3] - gt_poses[-1, :3, 3]) < 0.03  # the first pose is the true one
 
 
+def test_reference_is_kept_while_it_supports_the_frames(room):
+    """Frame-to-keyframe tracking: the warping reference stays while frames keep 70 % of its
+    verified matches, then the newest frame that still did takes over; with a share of 1 every
+    frame is the next one's reference (frame to frame). Drift accumulates only at changes, so
+    the kept reference is at least as accurate here."""
+    runs = {}
+    for keep in (1.0, 0.7):
+        cfg = profile_config("feature_metric", tracking={"reference_keep_inliers": keep})
+        slam = Slam(cfg, room.camera)
+        references = []
+        for i in range(len(room)):
+            slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None)
+            references.append(slam.reference_frame_id)
+        stamps, poses = slam.trajectory()
+        runs[keep] = references, 100 * ate(*room.gt_trajectory, stamps, poses).rmse
+    assert runs[1.0][0] == list(range(len(room)))
+    kept = runs[0.7][0]
+    assert kept[0] == 0 and len(set(kept)) <= len(room) // 2, kept
+    for i in range(1, len(room)):
+        assert kept[i] == kept[i - 1] or kept[i - 1] < kept[i] < i, kept  # a change picks an earlier frame
+    assert runs[0.7][1] <= runs[1.0][1] + 0.05, runs
+
+
 def test_rendering_profile_builds_no_front_end(small_room):
     slam, results, tracked = run_slam(profile_config("rendering", quick=True), small_room, frames=3)
     assert slam.association is None and slam.relocaliser is None
