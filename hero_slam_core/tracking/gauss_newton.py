@@ -68,16 +68,18 @@ def projection_jacobian(fx: float, fy: float, points: torch.Tensor) -> tuple[tor
 
 def refine_pose(
     pose: torch.Tensor, linearise: Callable[[torch.Tensor], Linearisation | None], iterations: int,
-    damping: float = 1e-3,
+    damping: float = 1e-3, converged: float = 1e-4,
 ) -> tuple[torch.Tensor, int]:
     """Levenberg-Marquardt from ``pose``; returns the refined pose and the accepted steps.
 
     A step is kept only when the robust cost falls; a rejected step raises the damping, so the
-    result is never worse (by this cost) than the start.
+    result is never worse (by this cost) than the start. An accepted step below ``converged``
+    (radians and metres: 0.1 mm) ends the refinement: the next would change nothing visible.
     """
     current = linearise(pose)
     if current is None:
         return pose, 0
+    cost = current.cost()
     accepted = 0
     for _ in range(iterations):
         weights = current.weights
@@ -88,9 +90,12 @@ def refine_pose(
         step = torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient)
         candidate = orthonormalise(pose @ se3_exp(step))
         trial = linearise(candidate)
-        if trial is not None and trial.cost() < current.cost():
-            pose, current, damping = candidate, trial, damping / 10
+        trial_cost = trial.cost() if trial is not None else float("inf")
+        if trial_cost < cost:
+            pose, current, cost, damping = candidate, trial, trial_cost, damping / 10
             accepted += 1
+            if float(step.abs().max()) < converged:
+                break
         else:
             damping *= 10
     return pose, accepted
