@@ -32,7 +32,7 @@ from hero_slam_core.geometry import (
 from hero_slam_core.keyframes import KeyframeDatabase
 from hero_slam_core.mapping.bounds import bounds_from_frames
 from hero_slam_core.mapping.mapper import Mapper
-from hero_slam_core.tracking.gauss_newton import refine_pose
+from hero_slam_core.tracking.gauss_newton import Linearisation, refine_pose
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker
 from hero_slam_core.tracking.warping import WarpingTerm
@@ -268,3 +268,15 @@ def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
     limit = 1.0 if pair_id.startswith("tum") else 2.5  # 3DMatch: unregistered colour/depth (see above)
     assert t1 < limit and r1 < 1.0, (t1, r1)
     assert result.state == "ok"
+
+
+def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
+    """Rows that constrain no direction (a zero Jacobian) or a non-finite system end the
+    refinement at the start pose instead of raising or returning NaN."""
+    start = REF_POSE.clone()
+    flat = Linearisation(torch.ones(20), torch.zeros(20, 6), 2.0)
+    pose, accepted = refine_pose(start, lambda pose: flat, 4)
+    assert accepted == 0 and torch.equal(pose, start)
+    broken = Linearisation(torch.full((20,), float("nan")), torch.ones(20, 6), 2.0)
+    pose, accepted = refine_pose(start, lambda pose: broken, 4)
+    assert accepted == 0 and torch.equal(pose, start)

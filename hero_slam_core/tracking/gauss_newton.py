@@ -87,6 +87,7 @@ def refine_pose(
         hessian = current.jacobian.T @ weighted
         gradient = weighted.T @ current.residuals
         diagonal = torch.diagonal(hessian).clamp_min(1e-9)
+        # Positive definite by the clamped diagonal; a non-finite step fails the cost test below.
         step = torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient)
         candidate = orthonormalise(pose @ se3_exp(step))
         trial = linearise(candidate)

@@ -36,7 +36,8 @@ def constant_velocity_guess(previous: torch.Tensor, before_previous: torch.Tenso
 
 
 class Tracker:
-    """Adam on a pose update (axis-angle + translation), keeping the lowest-loss pose."""
+    """Levenberg-Marquardt on the terms' residuals (where they offer them), then Adam on a pose
+    update (axis-angle + translation) of the summed losses, keeping the lowest-loss pose."""
 
     def __init__(self, cfg: TrackingConfig, terms: list[TrackingTerm], lock: threading.Lock):
         if not terms:
