@@ -87,8 +87,10 @@ def refine_pose(
         hessian = current.jacobian.T @ weighted
         gradient = weighted.T @ current.residuals
         diagonal = torch.diagonal(hessian).clamp_min(1e-9)
-        # Positive definite by the clamped diagonal; a non-finite step fails the cost test below.
+        # Positive definite by the clamped diagonal; non-finite rows give a non-finite step.
         step = torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient)
+        if not bool(torch.isfinite(step).all()):
+            break
         candidate = orthonormalise(pose @ se3_exp(step))
         trial = linearise(candidate)
         trial_cost = trial.cost() if trial is not None else float("inf")
