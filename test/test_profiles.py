@@ -117,7 +117,7 @@ def test_build_config_without_cpu_budget_or_profile():
     assert full.tracking.iterations == profile_settings("feature_metric")[("tracking", "iterations")]
     assert full.warping.losses == list(WARPING_LOSSES)
     plain = cli.build_config("synthetic", [], "cpu", False)
-    assert plain.tracking.profile == "hybrid" and plain.tracking.iterations == 10 and plain.tracking.n_pixels == 256
+    assert plain.tracking.profile == "hybrid" and plain.tracking.iterations == 3 and plain.tracking.n_pixels == 256
     assert cli.build_config("synthetic", [], "cpu", False, "rendering", []).warping.losses == []
 
 

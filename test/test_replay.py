@@ -36,14 +36,16 @@ pytestmark = pytest.mark.usefixtures("ros_domain")
 
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
 RELIABLE = QoSProfile(depth=50)
+FRAMES = 360
 LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
-    """8 s at 30 Hz; the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker,
-    about one frame per second on a 2-core CPU, still sees overlapping frames at 1x."""
-    root = generate_sequence(tmp_path_factory.mktemp("replay") / "room", n_frames=240, width=320, height=240, seed=0,
+    """12 s at 30 Hz (3 s at 4x: after the first frame's fit, enough for several tracked frames on
+    a 2-core CPU); the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker,
+    a few frames per second here, still sees overlapping frames at 1x."""
+    root = generate_sequence(tmp_path_factory.mktemp("replay") / "room", n_frames=FRAMES, width=320, height=240, seed=0,
                              pace=0.1)
     return SyntheticSequence(root)
 
@@ -160,7 +162,7 @@ def trajectory(messages) -> tuple[np.ndarray, np.ndarray]:
 def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
     quick = tmp_path / "quick.yaml"  # a small mapping budget; bounds estimated (odom is not the room's frame)
     quick.write_text(yaml.safe_dump({"mapping": {"first_frame_iterations": 10, "iterations": 2, "n_rays": 256},
-                                     "keyframes": {"every": 2}}))
+                                     "keyframes": {"every": 2}, "tracking": {"iterations": 1}}))
     rclpy.init(context=context)
     slam = SlamNodes(context=context, tracker_overrides=[
         Parameter("device", value="cpu"), Parameter("dataset_config", value="synthetic"),
@@ -195,7 +197,7 @@ def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
         spin_until(executor, lambda: recorder.got["/mesh"] and recorder.got["/cloud"], "the mesh and the cloud", 30)
         odometry = [m for _, m in recorder.got["/odometry"]]
         truth = [m for _, m in recorder.got["/ground_truth/pose"]]
-        assert len(truth) == 240  # the replayed ground-truth topic, recorded like the odometry
+        assert len(truth) == FRAMES  # the replayed ground-truth topic, recorded like the odometry
         result = ate(*trajectory(truth), *trajectory(odometry))  # TUM protocol: rigid alignment
         print(f"rate {rate}x: {len(odometry)} of {len(truth)} frames tracked, dropped "
               f"{tracker.counters['dropped_busy']}, ATE {100 * result.rmse:.2f} cm")
