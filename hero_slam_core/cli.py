@@ -199,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
             from .datasets.synthetic import ensure_sequence
 
             out = args.out or Path("hero_slam_demo")
+            # A configuration mistake is reported before seconds of sequence generation.
+            build_config("synthetic", args.config, args.device, args.full_budget, args.profile, args.losses)
             data = ensure_sequence(out / "sequence", n_frames=args.frames)
             log.info("demo sequence: %s", data)
             return _run(args, "synthetic", data, out / "result")

@@ -296,6 +296,15 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
     bad = [size for size in config.warping.patch_sizes if size < 3 or size % 2 == 0]
     if bad or not config.warping.patch_sizes:
         raise ConfigError(f"{where}: warping.patch_sizes must be odd sizes >= 3, got {config.warping.patch_sizes}")
+    if config.tracking.gauss_newton_iterations < 0:
+        raise ConfigError(f"{where}: tracking.gauss_newton_iterations must be >= 0, got "
+                          f"{config.tracking.gauss_newton_iterations}")
+    if not 0 < config.tracking.reference_keep_inliers <= 1:
+        raise ConfigError(f"{where}: tracking.reference_keep_inliers must be in (0, 1] (1 = frame to frame), got "
+                          f"{config.tracking.reference_keep_inliers}")
+    for key in ("gn_sigma_rgb", "gn_sigma_depth", "gn_sigma_kp_px", "gn_huber"):
+        if not getattr(config.warping, key) > 0:
+            raise ConfigError(f"{where}: warping.{key} must be > 0, got {getattr(config.warping, key)}")
 
 
 def from_dict(cls: type, data: dict[str, Any], where: str = "config", prefix: str = "") -> Any:

@@ -63,6 +63,15 @@ def test_config_typo_is_named(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+def test_demo_reports_a_config_error_before_generating_anything(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracking:\n  reference_keep_inliers: 2.0\n")
+    result = run_cli("demo", "--out", tmp_path / "demo", "--config", bad)
+    assert result.returncode == 2
+    assert "tracking.reference_keep_inliers" in result.stderr and "bad.yaml" in result.stderr
+    assert not (tmp_path / "demo").exists()
+
+
 def test_missing_image_is_named(tmp_path):
     root = tmp_path / "rgbd_dataset_freiburg3_test"
     root.mkdir()

@@ -76,6 +76,11 @@ def test_feature_metric_profile_overrides_the_cpu_budget_it_stacks_on():
     ("warping:\n  patch_sizes: [3, 4]\n", "warping.patch_sizes"),
     ("warping:\n  patch_sizes: [1]\n", "warping.patch_sizes"),
     ("warping:\n  patch_sizes: []\n", "warping.patch_sizes"),
+    ("tracking:\n  gauss_newton_iterations: -1\n", "tracking.gauss_newton_iterations must be >= 0"),
+    ("tracking:\n  reference_keep_inliers: 0.0\n", "tracking.reference_keep_inliers must be in (0, 1]"),
+    ("tracking:\n  reference_keep_inliers: 1.5\n", "tracking.reference_keep_inliers"),
+    ("warping:\n  gn_sigma_rgb: 0.0\n", "warping.gn_sigma_rgb must be > 0"),
+    ("warping:\n  gn_huber: -1.0\n", "warping.gn_huber"),
 ])
 def test_invalid_choices_are_config_errors_naming_key_and_file(tmp_path, text, key):
     path = tmp_path / "mine.yaml"
