@@ -130,17 +130,22 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, **selection) -> int:
+def _config(args: argparse.Namespace, config_name: str) -> SlamConfig:
+    return build_config(config_name, args.config, args.device, args.full_budget, args.profile, args.losses)
+
+
+def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, cfg: SlamConfig | None = None,
+         **selection) -> int:
     from .runner import run_sequence
     from .slam import resolve_device
 
-    if dataset == "bag":  # the configuration of the dataset it was converted from
-        from .bags.sequence import bag_config_name
+    if cfg is None:
+        if dataset == "bag":  # the configuration of the dataset it was converted from
+            from .bags.sequence import bag_config_name
 
-        config_name = bag_config_name(path)
-    else:
-        config_name = dataset
-    cfg = build_config(config_name, args.config, args.device, args.full_budget, args.profile, args.losses)
+            cfg = _config(args, bag_config_name(path))
+        else:
+            cfg = _config(args, dataset)
     sequence = open_dataset(dataset, path, **selection)
     bounds = getattr(sequence, "scene_bounds", None) if not cfg.scene.bounds else None
     log.info("%s: %d frames, camera %dx%d, device %s", path, len(sequence), sequence.camera.width,
@@ -199,11 +204,10 @@ def main(argv: list[str] | None = None) -> int:
             from .datasets.synthetic import ensure_sequence
 
             out = args.out or Path("hero_slam_demo")
-            # A configuration mistake is reported before seconds of sequence generation.
-            build_config("synthetic", args.config, args.device, args.full_budget, args.profile, args.losses)
+            cfg = _config(args, "synthetic")  # before seconds of generation: a config mistake shows first
             data = ensure_sequence(out / "sequence", n_frames=args.frames)
             log.info("demo sequence: %s", data)
-            return _run(args, "synthetic", data, out / "result")
+            return _run(args, "synthetic", data, out / "result", cfg=cfg)
     except UserError as exc:
         print(f"hero-slam: error: {exc}", file=sys.stderr)
         return 2

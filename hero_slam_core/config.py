@@ -102,8 +102,8 @@ class TrackingConfig:
     relocalisation_min_inliers: int = 30
     # Frame-to-keyframe tracking (profiles with features): the warping reference stays while a
     # frame keeps at least this share of the verified matches the reference's first tracked
-    # frame had; the frame that falls below becomes the next reference. Drift then accumulates
-    # only when the reference changes. 1 = always the newest frame (frame to frame).
+    # frame had; then the newest frame that still had that share becomes the reference. Drift
+    # accumulates only when the reference changes. 1 = always the newest frame (frame to frame).
     reference_keep_inliers: float = 0.7
     # Levenberg-Marquardt steps on the warping residuals before the loss iterations (0 = none);
     # see tracking/gauss_newton.py.
