@@ -12,6 +12,11 @@ tracking:
   iterations: 3
   n_pixels: 256
 mapping:
+  # The coarse field this budget affords moves keyframe poses away from what tracking measured:
+  # with pose refinement in bundle adjustment the semireal ATE rose in five of six cases measured
+  # (dev-fr2desk every 5th frame 0.118 -> 0.287 cm, fr1xyz 0.344 -> 0.477 cm) and stayed level
+  # in the sixth (fast preset every 10th frame: 1.94 -> 1.93 cm; README).
+  optimise_poses: false
   iterations: 10
   first_frame_iterations: 60
   n_rays: 768

@@ -147,14 +147,18 @@ class WarpingConfig:
     kp: float = 1.0e-2  # L_fp: keypoint reprojection (Huber of the pixel distance)
     feat: float = 1.0  # L_fd: dense-descriptor consistency (L1)
     patch_sizes: list[int] = dataclasses.field(default_factory=lambda: [3])
-    n_patches: int = 512  # patch centres: verified keypoints first, then random pixels with depth
+    n_patches: int = 512  # centres: verified keypoints first, then the steepest pixel of each grid cell
     ssim_alpha: float = 0.85  # 1 = pure SSIM, below adds an L1 share (see losses.patch_dissimilarity)
     huber_px: float = 2.0
     occlusion_threshold: float = 0.05  # relative depth disagreement that marks a patch occluded
     normal_step: int = 2  # pixels between the depth samples a normal is estimated from
-    # Levenberg-Marquardt refinement (tracking.gauss_newton_iterations): the noise sigma that
-    # scales each residual family (colour 0-1 after removing each patch's mean; depth relative to
-    # the patch's depth; keypoints in pixels at their pyramid level) and a Huber threshold.
+    # Levenberg-Marquardt refinement (tracking.gauss_newton_iterations): its own patch set,
+    # chosen like the losses' (more residuals make a more precise pose, at a cost linear in their
+    # number; the losses only score the result), the noise sigma that scales each residual
+    # family (grey level 0-1 after removing each patch's mean; depth relative to the patch's
+    # depth; keypoints in pixels at their pyramid level) and a Huber threshold.
+    gn_patches: int = 256
+    gn_patch_size: int = 5
     gn_sigma_rgb: float = 0.01
     gn_sigma_depth: float = 0.01
     gn_sigma_kp_px: float = 1.0
@@ -296,6 +300,11 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
     bad = [size for size in config.warping.patch_sizes if size < 3 or size % 2 == 0]
     if bad or not config.warping.patch_sizes:
         raise ConfigError(f"{where}: warping.patch_sizes must be odd sizes >= 3, got {config.warping.patch_sizes}")
+    if config.warping.gn_patch_size < 3 or config.warping.gn_patch_size % 2 == 0:
+        raise ConfigError(f"{where}: warping.gn_patch_size must be an odd size >= 3, got {config.warping.gn_patch_size}")
+    if config.warping.gn_patches < 1 or config.warping.n_patches < 1:
+        raise ConfigError(f"{where}: warping.n_patches and warping.gn_patches must be >= 1, got "
+                          f"{config.warping.n_patches} and {config.warping.gn_patches}")
     if config.tracking.gauss_newton_iterations < 0:
         raise ConfigError(f"{where}: tracking.gauss_newton_iterations must be >= 0, got "
                           f"{config.tracking.gauss_newton_iterations}")

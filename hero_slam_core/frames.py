@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
 from .datasets.base import Frame
 from .geometry import PinholeCamera
+
+_CENTRAL_DIFFERENCE = np.array([[-0.5, 0.0, 0.5]], dtype=np.float32)
 
 
 @dataclass
@@ -21,6 +24,8 @@ class DeviceFrame:
     depth: torch.Tensor
     camera: PinholeCamera
     known_valid_fraction: float | None = None  # when the caller has counted already
+    _intensity: torch.Tensor | None = field(default=None, init=False, repr=False)
+    _depth_samples: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     @classmethod
     def from_frame(cls, frame: Frame, device: torch.device, valid_fraction: float | None = None) -> DeviceFrame:
@@ -32,6 +37,39 @@ class DeviceFrame:
             camera=frame.camera,
             known_valid_fraction=valid_fraction,
         )
+
+    @property
+    def intensity_with_gradients(self) -> torch.Tensor:
+        """(H, W, 3): grey level and its central-difference derivatives in u and v, computed once.
+
+        Photometric alignment samples all three at sub-pixel positions with one bilinear lookup;
+        sampled central differences vary smoothly, where the bilinear interpolant's own slope
+        jumps at every pixel border. (OpenCV's filters on the host copy take a third of the
+        time torch's elementwise passes do on a CPU.)
+        """
+        if self._intensity is None:
+            grey = cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY)
+            d_u = cv2.filter2D(grey, -1, _CENTRAL_DIFFERENCE, borderType=cv2.BORDER_REPLICATE)
+            d_v = cv2.filter2D(grey, -1, _CENTRAL_DIFFERENCE.T, borderType=cv2.BORDER_REPLICATE)
+            self._intensity = torch.from_numpy(cv2.merge([grey, d_u, d_v])).to(self.color.device)
+        return self._intensity
+
+    @property
+    def depth_with_gradients(self) -> torch.Tensor:
+        """(H, W, 4): depth, validity (1 where measured), and the depth's central differences in
+        u and v (0 where a neighbour is missing), computed once for bilinear lookups: a sampled
+        validity below 1 marks a blend with a missing pixel."""
+        if self._depth_samples is None:
+            depth = self.depth.cpu().numpy()
+            valid = (depth > 0).astype(np.float32)
+            gradients = []
+            for kernel in (_CENTRAL_DIFFERENCE, _CENTRAL_DIFFERENCE.T):
+                difference = cv2.filter2D(depth, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+                neighbours = cv2.erode(valid, np.ones(kernel.shape, np.uint8), borderType=cv2.BORDER_CONSTANT,
+                                       borderValue=0)
+                gradients.append(difference * neighbours)
+            self._depth_samples = torch.from_numpy(cv2.merge([depth, valid, *gradients])).to(self.depth.device)
+        return self._depth_samples
 
     @property
     def valid_fraction(self) -> float:

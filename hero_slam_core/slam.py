@@ -182,7 +182,7 @@ class Slam:
     def _initialise(self, frame: DeviceFrame, raw: Frame, pose: torch.Tensor) -> None:
         terms: list[TrackingTerm] = []
         if self.association is not None:
-            terms.append(WarpingTerm(self.cfg.warping, self.generator))
+            terms.append(WarpingTerm(self.cfg.warping))
         if self.uses_field:
             # The keyframes' pixels are the map's (bundle adjustment, cloud): only a field needs them,
             # and a live feature_metric tracker would otherwise fill max_keyframes of memory for nothing.

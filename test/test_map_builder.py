@@ -43,8 +43,9 @@ def quick_config(**mapping):
 
 @pytest.fixture(scope="module")
 def built(room):
-    """Three keyframes at their ground-truth poses, bundle adjustment after each."""
-    builder = MapBuilder(quick_config(), room.camera, bounds=room.scene_bounds)
+    """Three keyframes at their ground-truth poses, bundle adjustment (poses too: the CPU profile
+    leaves them alone) after each."""
+    builder = MapBuilder(quick_config(optimise_poses=True), room.camera, bounds=room.scene_bounds)
     received = {}
     for i in KEYFRAMES:
         frame = room[i]

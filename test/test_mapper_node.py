@@ -56,10 +56,12 @@ def room(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def quick_yaml(room, tmp_path_factory):
-    """A small mapping budget and the room's bounds, as a core config file (config_files)."""
+    """A small mapping budget and the room's bounds, as a core config file (config_files);
+    keyframe poses refined as on a GPU (the CPU profile leaves them alone), so that
+    map_to_odom has corrections to publish."""
     path = tmp_path_factory.mktemp("config") / "quick.yaml"
     path.write_text(yaml.safe_dump({
-        "mapping": {"first_frame_iterations": 20, "iterations": 2, "n_rays": 512},
+        "mapping": {"first_frame_iterations": 20, "iterations": 2, "n_rays": 512, "optimise_poses": True},
         "keyframes": {"pixel_fraction": 0.2},
         "scene": {"bounds": room.scene_bounds.tolist()},
     }))

@@ -6,6 +6,7 @@ estimated pose is the variable, and these tests would fail if it were not.
 
 import threading
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -35,7 +36,7 @@ from hero_slam_core.mapping.mapper import Mapper
 from hero_slam_core.tracking.gauss_newton import Linearisation, refine_pose
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker
-from hero_slam_core.tracking.warping import WarpingTerm
+from hero_slam_core.tracking.warping import WarpingTerm, _steepest_in_cells
 
 # About 4.7 cm and 2.1 degrees: ~20 px of image motion at TUM resolution.
 PERTURB_ROT = torch.tensor([0.02, -0.03, 0.01])
@@ -87,7 +88,7 @@ def track(terms, frame, context, start, iterations: int, lr: float):
 def test_warping_losses_alone_pull_a_perturbed_pose_back(pair_id):
     frame, context, truth = warping_context(pair_id)
     start = perturbed(truth)
-    term = WarpingTerm(WarpingConfig(), torch.Generator().manual_seed(0))
+    term = WarpingTerm(WarpingConfig())
     result = track([term], frame, context, start, iterations=60, lr=0.003)
     t0, r0 = pose_error(start, truth)
     t1, r1 = pose_error(result.pose, truth)
@@ -106,7 +107,7 @@ def test_each_warping_loss_has_a_gradient_toward_the_truth(loss):
     patches) every loss alone is lower at the truth and its pose gradient is a descent
     direction toward it; for the smooth geometric losses autograd matches a finite difference."""
     frame, context, truth = warping_context("tum_case_2")
-    term = WarpingTerm(WarpingConfig(losses=[loss]), torch.Generator().manual_seed(0))
+    term = WarpingTerm(WarpingConfig(losses=[loss]))
     assert term.prepare(frame, context)
     truth_t = torch.tensor(truth, dtype=torch.float32)
     delta = torch.cat([0.1 * PERTURB_ROT, 0.1 * PERTURB_TRANS])
@@ -160,19 +161,23 @@ REF_POSE = pose_from_params(torch.tensor([0.05, 0.3, -0.02, 0.2, -0.1, 0.3]))
 CUR_POSE = pose_from_params(torch.tensor([0.07, 0.27, -0.03, 0.24, -0.08, 0.34]))
 
 
-def room_frame(pose: torch.Tensor, index: int) -> Frame:
+def room_frame(pose: torch.Tensor, index: int, blur: float = 0.0) -> Frame:
+    """An exact render of the analytic room; ``blur`` (pixels) smooths the colour so that the
+    image's central differences equal the slope of its bilinear interpolant."""
     color, depth = render_room(CAM, pose)
-    return Frame(index, float(index), color.numpy().astype(np.float32), depth.numpy().astype(np.float32), CAM,
-                 pose.numpy().astype(np.float64))
+    color = color.numpy().astype(np.float32)
+    if blur:
+        color = cv2.GaussianBlur(color, (0, 0), blur)
+    return Frame(index, float(index), color, depth.numpy().astype(np.float32), CAM, pose.numpy().astype(np.float64))
 
 
-def room_patch_term(cfg: WarpingConfig):
+def room_patch_term(cfg: WarpingConfig, blur: float = 0.0):
     """The warping term prepared on exact renders of the analytic room (planar walls)."""
-    ref, cur = room_frame(REF_POSE, 0), room_frame(CUR_POSE, 1)
+    ref, cur = room_frame(REF_POSE, 0, blur), room_frame(CUR_POSE, 1, blur)
     context = TrackingContext(
         reference=DeviceFrame.from_frame(ref, torch.device("cpu")), reference_pose=REF_POSE, features=None
     )
-    term = WarpingTerm(cfg, torch.Generator().manual_seed(0))
+    term = WarpingTerm(cfg)
     assert term.prepare(DeviceFrame.from_frame(cur, torch.device("cpu")), context)
     return term, cur
 
@@ -222,9 +227,10 @@ def numeric_jacobian(term: WarpingTerm, pose: torch.Tensor, eps: float) -> torch
 
 @pytest.mark.parametrize("loss", ["rgb", "depth"])
 def test_patch_residual_jacobians_match_finite_differences(loss):
-    """On exact renders (smooth images) the analytic Jacobian of each patch residual family
-    agrees with central differences in every pose direction."""
-    term, _ = room_patch_term(WarpingConfig(losses=[loss]))
+    """On exact renders (colour smoothed, so that image slopes are well defined) the analytic
+    Jacobian of each patch residual family agrees with central differences in every pose
+    direction."""
+    term, _ = room_patch_term(WarpingConfig(losses=[loss]), blur=1.5)
     pose = update_pose(CUR_POSE, torch.tensor([0.002, -0.001, 0.001]), torch.tensor([0.003, 0.002, -0.002]))
     analytic = term.linearise(pose).jacobian
     numeric = numeric_jacobian(term, pose, 1e-4)
@@ -234,7 +240,7 @@ def test_patch_residual_jacobians_match_finite_differences(loss):
 
 def test_keypoint_residual_jacobian_matches_finite_differences():
     frame, context, truth = warping_context("tum_case_2")
-    term = WarpingTerm(WarpingConfig(losses=["kp"]), torch.Generator().manual_seed(0))
+    term = WarpingTerm(WarpingConfig(losses=["kp"]))
     assert term.prepare(frame, context)
     pose = perturbed(truth, 0.1)
     analytic, numeric = term.linearise(pose).jacobian, numeric_jacobian(term, pose, 1e-3)
@@ -261,7 +267,7 @@ def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
     frame, context, truth = warping_context(pair_id)
     ref_pose = context.reference_pose
     verified = ref_pose @ torch.as_tensor(np.linalg.inv(context.correspondences.relative), dtype=torch.float32)
-    term = WarpingTerm(WarpingConfig(), torch.Generator().manual_seed(0))
+    term = WarpingTerm(WarpingConfig())
     cfg = TrackingConfig(iterations=1, gauss_newton_iterations=4)
     result = Tracker(cfg, [term], threading.Lock()).track(frame, [verified], context)
     t1, r1 = pose_error(result.pose, truth)
@@ -280,3 +286,42 @@ def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     broken = Linearisation(torch.full((20,), float("nan")), torch.ones(20, 6), 2.0)
     pose, accepted = refine_pose(start, lambda pose: broken, 4)
     assert accepted == 0 and torch.equal(pose, start)
+
+
+def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
+    """Each grid cell contributes its steepest grey-level pixel; a cell whose steepest pixel has
+    no depth gives its steepest pixel with depth instead."""
+    h, w = 48, 64
+    color = np.full((h, w, 3), 0.5, np.float32)
+    color[10, 20] = color[30, 40] = 1.0  # two bright dots: the steepest slopes sit beside them
+    depth = np.ones((h, w), np.float32)
+    depth[10, 19] = depth[10, 21] = 0.0  # no depth beside the first dot's left and right
+    camera = PinholeCamera(50.0, 50.0, 32.0, 24.0, w, h)
+    frame = DeviceFrame.from_frame(Frame(0, 0.0, color, depth, camera), torch.device("cpu"))
+    u, v = _steepest_in_cells(frame, 12, margin=4)
+    cell = int(((h - 8) * (w - 8) / 12) ** 0.5)
+    assert len(u) == ((h - 8) // cell) * ((w - 8) // cell)
+    picked = set(zip(u.tolist(), v.tolist()))
+    assert {(39, 30), (41, 30)} & picked  # beside the second dot (slope 0.25 left or right)
+    assert not {(19, 10), (21, 10)} & picked  # the first dot's left/right neighbours lack depth
+    assert {(20, 9), (20, 11)} & picked  # so its vertical neighbours are chosen
+    slopes = frame.intensity_with_gradients[v, u, 1:].norm(dim=-1)
+    assert bool((depth[v.numpy(), u.numpy()] > 0).all()) and float(slopes.max()) == pytest.approx(0.25)
+
+
+def test_refinement_solves_its_own_denser_patch_set():
+    """gn_patches / gn_patch_size shape the rows Levenberg-Marquardt solves and leave the
+    losses' patches alone; on exact renders 24 small patches leave the pose millimetres off, the
+    dense set converges."""
+    start = update_pose(CUR_POSE, torch.tensor([0.004, -0.005, 0.003]), torch.tensor([0.006, -0.005, 0.006]))
+    rows, errors = {}, {}
+    for count, size in ((32, 3), (256, 5)):
+        term, _ = room_patch_term(WarpingConfig(losses=["rgb", "depth"], n_patches=32, gn_patches=count,
+                                                gn_patch_size=size))
+        (losses_patches,) = term._patches  # one size, at most 32 centres (some fall on grazing walls)
+        assert losses_patches["plane_points"].shape[1] == 9 and 16 <= losses_patches["plane_points"].shape[0] <= 32
+        rows[count] = len(term.linearise(start).residuals)
+        refined, _ = refine_pose(start, term.linearise, 8)
+        errors[count] = pose_error(refined, CUR_POSE)
+    assert errors[256][0] < 0.1 and errors[256][1] < 0.05 and errors[32][0] > 2 * errors[256][0], errors
+    assert rows[256] > 15 * rows[32]  # 256 x 25 pixels against 32 x 9, less the patches out of view

@@ -18,7 +18,7 @@ from typing import Callable
 
 import torch
 
-from ..geometry import orthonormalise, se3_exp, skew
+from ..geometry import orthonormalise, se3_exp
 
 
 @dataclass
@@ -51,19 +51,36 @@ class Linearisation:
         )
 
 
-def point_jacobian(points: torch.Tensor) -> torch.Tensor:
-    """d X / d xi (..., 3, 6) of current-camera points ``X`` (..., 3) under ``T exp(xi)``."""
-    minus_eye = -torch.eye(3, dtype=points.dtype, device=points.device).expand(*points.shape[:-1], 3, 3)
-    return torch.cat([skew(points), minus_eye], dim=-1)
+def pixel_jacobians(fx: float, fy: float, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """d u / d xi and d v / d xi (..., 6) of the projections of current-camera points (..., 3)
+    under ``T exp(xi)``, in closed form (the chain through the 3x6 point Jacobian, multiplied
+    out, costs a few elementwise products instead of batched small matrix products)."""
+    x, y = points[..., 0], points[..., 1]
+    inv_z = 1 / points[..., 2].clamp_min(1e-6)
+    xn, yn = x * inv_z, y * inv_z
+    zero = torch.zeros_like(xn)
+    d_u = fx * torch.stack([xn * yn, -1 - xn * xn, yn, -inv_z, zero, xn * inv_z], dim=-1)
+    d_v = fy * torch.stack([1 + yn * yn, -xn * yn, -xn, zero, -inv_z, yn * inv_z], dim=-1)
+    return d_u, d_v
 
 
-def projection_jacobian(fx: float, fy: float, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """d u / d X and d v / d X (..., 3) of the pinhole projection of camera points (..., 3)."""
-    x, y, z = points[..., 0], points[..., 1], points[..., 2].clamp_min(1e-6)
-    zero = torch.zeros_like(z)
-    du = torch.stack([fx / z, zero, -fx * x / z**2], dim=-1)
-    dv = torch.stack([zero, fy / z, -fy * y / z**2], dim=-1)
-    return du, dv
+def image_jacobian(
+    fx: float, fy: float, points: torch.Tensor, slope_u: torch.Tensor, slope_v: torch.Tensor
+) -> torch.Tensor:
+    """d I(pi(X)) / d xi (..., 6) of an image with slopes ``slope_u``, ``slope_v`` (...) at the
+    projections of current-camera points (..., 3): :func:`pixel_jacobians` contracted with the
+    slopes, without forming either pixel Jacobian (the dense residuals' hot path)."""
+    inv_z = 1 / points[..., 2].clamp_min(1e-6)
+    xn, yn = points[..., 0] * inv_z, points[..., 1] * inv_z
+    a, b = fx * slope_u, fy * slope_v
+    c = a * xn + b * yn
+    return torch.stack([b + yn * c, -(a + xn * c), a * yn - b * xn, -a * inv_z, -b * inv_z, c * inv_z], dim=-1)
+
+
+def depth_jacobian(points: torch.Tensor) -> torch.Tensor:
+    """d z / d xi (..., 6) of current-camera points (..., 3) under ``T exp(xi)``."""
+    zero = torch.zeros_like(points[..., 0])
+    return torch.stack([-points[..., 1], points[..., 0], zero, zero, zero, -torch.ones_like(zero)], dim=-1)
 
 
 def refine_pose(

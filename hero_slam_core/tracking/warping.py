@@ -19,6 +19,8 @@ the ground truth), so the losses pull a perturbed pose back toward the true one.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 
@@ -26,7 +28,7 @@ from ..config import WarpingConfig
 from ..frames import DeviceFrame
 from ..geometry import invert_pose, pixel_directions, project
 from ..losses import masked_mean, patch_dissimilarity
-from .gauss_newton import Linearisation, point_jacobian, projection_jacobian
+from .gauss_newton import Linearisation, depth_jacobian, image_jacobian, pixel_jacobians
 from .terms import TrackingContext, TrackingTerm
 
 _MIN_KEYPOINTS = 6
@@ -49,34 +51,25 @@ def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch
     return out[0, :, 0].T.reshape(*u.shape, c)
 
 
-def _bilinear_corners(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
-    """The four neighbours (..., C) of an (H, W, C) image around each position and the fractions."""
-    h, w = image.shape[:2]
-    u = u.clamp(0, w - 1)
-    v = v.clamp(0, h - 1)
-    u0 = u.detach().floor().clamp(max=w - 2).long()
-    v0 = v.detach().floor().clamp(max=h - 2).long()
-    corners = image[v0, u0], image[v0, u0 + 1], image[v0 + 1, u0], image[v0 + 1, u0 + 1]
-    return corners, (u - u0)[..., None], (v - v0)[..., None]
+class WarpedPatch(NamedTuple):
+    """Reference patches (N, P pixels) moved into the current frame at one relative pose."""
+
+    points: torch.Tensor  # (N, P, 3) plane points in the current camera
+    u: torch.Tensor  # (N, P) their pixels
+    v: torch.Tensor
+    seen_depth: torch.Tensor  # (N, P) depth the current frame measures there
+    seen_du: torch.Tensor  # (N, P) its derivatives in u and v
+    seen_dv: torch.Tensor
+    moved_measured: torch.Tensor  # (N, P, 3) the reference's measured points, moved
+    visible: torch.Tensor  # (N,) patches inside, on valid depth, not occluded
 
 
-def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear depth at pixel positions and whether all four neighbours have depth (a blend
-    with a missing pixel is no measurement); differentiable in ``u``, ``v``."""
-    (d00, d01, d10, d11), fu, fv = _bilinear_corners(depth[..., None], u, v)
-    value = (d00 * (1 - fu) + d01 * fu) * (1 - fv) + (d10 * (1 - fu) + d11 * fu) * fv
-    valid = (d00 > 0) & (d01 > 0) & (d10 > 0) & (d11 > 0)
-    return value[..., 0], valid[..., 0]
-
-
-def sample_with_gradient(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
-    """Bilinear values of an (H, W, C) image at positions (...) and their derivatives in u and
-    v, each (..., C): what a Gauss-Newton step linearises the warped image with."""
-    (i00, i01, i10, i11), fu, fv = _bilinear_corners(image, u, v)
-    value = (i00 * (1 - fu) + i01 * fu) * (1 - fv) + (i10 * (1 - fu) + i11 * fu) * fv
-    d_u = (i01 - i00) * (1 - fv) + (i11 - i10) * fv
-    d_v = (i10 - i00) * (1 - fu) + (i11 - i01) * fu
-    return value, d_u, d_v
+def sample_depth(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Bilinear depth at pixel positions, whether it blends measured pixels only (a blend with
+    a missing pixel is no measurement), and its derivatives in u and v; differentiable in
+    ``u``, ``v``."""
+    depth, valid, d_u, d_v = sample_image(frame.depth_with_gradients, u, v).unbind(-1)
+    return depth, valid > 0.999, d_u, d_v
 
 
 def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -100,14 +93,30 @@ def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: in
     return normal, valid
 
 
+def _steepest_in_cells(frame: DeviceFrame, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """About ``count`` pixels (u, v): in each cell of a square grid over the image less
+    ``margin``, the one with the largest grey-level slope among pixels with depth."""
+    h, w = frame.depth.shape
+    cell = max(1, int(((h - 2 * margin) * (w - 2 * margin) / max(count, 1)) ** 0.5))
+    rows, cols = (h - 2 * margin) // cell, (w - 2 * margin) // cell
+    samples = frame.intensity_with_gradients[margin : margin + rows * cell, margin : margin + cols * cell]
+    slope = samples[..., 1] ** 2 + samples[..., 2] ** 2
+    depth = frame.depth[margin : margin + rows * cell, margin : margin + cols * cell]
+    slope = torch.where(depth > 0, slope, torch.full_like(slope, -1.0))
+    cells = slope.reshape(rows, cell, cols, cell).permute(0, 2, 1, 3).reshape(rows, cols, cell * cell)
+    best = cells.argmax(-1)
+    row = torch.arange(rows, device=best.device)[:, None] * cell + best // cell + margin
+    col = torch.arange(cols, device=best.device)[None, :] * cell + best % cell + margin
+    return col.reshape(-1), row.reshape(-1)
+
+
 class WarpingTerm(TrackingTerm):
     """The enabled warping losses, each weighted as configured."""
 
     name = "warping"
 
-    def __init__(self, cfg: WarpingConfig, generator: torch.Generator):
+    def __init__(self, cfg: WarpingConfig):
         self.cfg = cfg
-        self.generator = generator
         self.enabled = set(cfg.losses)
         self._ready = False
 
@@ -133,32 +142,41 @@ class WarpingTerm(TrackingTerm):
             dense = context.features.dense if context.features is not None else None
             self._dense = dense
             self._dense_target = dense.sample(self._kp[1]) if dense is not None else None
-        self._patches = self._prepare_patches(ref, corr if have_keypoints else None) if self.enabled & {"rgb", "depth"} else []
+        self._patches, self._gn_patches = [], []
+        if self.enabled & {"rgb", "depth"}:
+            verified = corr if have_keypoints else None
+            self._patches = self._prepare_patches(ref, verified, self.cfg.n_patches, self.cfg.patch_sizes)
+            gn_set = (self.cfg.gn_patches, [self.cfg.gn_patch_size])
+            self._gn_patches = (
+                self._patches if gn_set == (self.cfg.n_patches, self.cfg.patch_sizes)
+                else self._prepare_patches(ref, verified, *gn_set)
+            )
         self._ready = self._kp is not None or bool(self._patches)
         return self._ready
 
-    def _patch_centres(self, ref: DeviceFrame, corr) -> tuple[torch.Tensor, torch.Tensor]:
-        """Verified keypoints first (textured and matched), then random pixels with depth."""
+    def _patch_centres(self, ref: DeviceFrame, corr, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Verified keypoints first (textured and matched), then the pixel of steepest grey-level
+        slope in each cell of a grid (spread over the image, and where alignment has something
+        to hold on to; in a cell without texture it is still a depth measurement)."""
         h, w = ref.depth.shape
-        margin = max(self.cfg.patch_sizes) // 2 + self.cfg.normal_step + 1
         device = ref.depth.device
         us, vs = [], []
         if corr is not None:
             px = torch.from_numpy(corr.ref_pixels[corr.inliers]).to(device).round().long()
             us.append(px[:, 0])
             vs.append(px[:, 1])
-        n_random = max(0, self.cfg.n_patches - sum(len(u) for u in us))
-        if n_random:
-            u = torch.randint(margin, w - margin, (n_random,), generator=self.generator).to(device)
-            v = torch.randint(margin, h - margin, (n_random,), generator=self.generator).to(device)
+        n_more = max(0, count - sum(len(u) for u in us))
+        if n_more:
+            u, v = _steepest_in_cells(ref, n_more, margin)
             us.append(u)
             vs.append(v)
-        u, v = torch.cat(us)[: self.cfg.n_patches], torch.cat(vs)[: self.cfg.n_patches]
+        u, v = torch.cat(us)[:count], torch.cat(vs)[:count]
         inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
         return u[inside], v[inside]
 
-    def _prepare_patches(self, ref: DeviceFrame, corr) -> list[dict[str, torch.Tensor]]:
-        u, v = self._patch_centres(ref, corr)
+    def _prepare_patches(self, ref: DeviceFrame, corr, count: int, sizes: list[int]) -> list[dict[str, torch.Tensor]]:
+        """``count`` patches of each size around the same centres, lifted onto their depth planes."""
+        u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 + self.cfg.normal_step + 1)
         normal, ok = depth_normals(ref, u, v, self.cfg.normal_step)
         centre_z = ref.depth[v, u]
         centre_dir = pixel_directions(ref.camera, u.float(), v.float())
@@ -169,7 +187,7 @@ class WarpingTerm(TrackingTerm):
             return []
         plane_d = (normal * centre_dir * centre_z[:, None]).sum(-1)  # n . X = d, X the centre point
         patches = []
-        for size in self.cfg.patch_sizes:
+        for size in sizes:
             r = torch.arange(size, device=u.device) - size // 2
             dv, du = torch.meshgrid(r, r, indexing="ij")
             pu, pv = u[:, None] + du.reshape(-1), v[:, None] + dv.reshape(-1)  # (N, P)
@@ -181,6 +199,7 @@ class WarpingTerm(TrackingTerm):
                 "measured_points": dirs * measured_z[..., None],
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
+                "intensity": ref.intensity_with_gradients[pv, pu, 0],
                 "scale": centre_z,
             })
         return patches
@@ -194,7 +213,7 @@ class WarpingTerm(TrackingTerm):
             angle = torch.arccos(((moved[0, 0] + moved[1, 1] + moved[2, 2] - 1) / 2).clamp(-1, 1))
             if float(torch.linalg.vector_norm(moved[:3, 3])) < _VISIBILITY_REFRESH[0] and float(angle) < _VISIBILITY_REFRESH[1]:
                 return
-        for patch in self._patches:
+        for patch in (*self._patches, *self._gn_patches):
             patch.pop("consistent", None)
         self._mask_pose = pose
 
@@ -240,25 +259,25 @@ class WarpingTerm(TrackingTerm):
         moved_plane = patch["plane_points"] @ rotation.T + translation
         u, v, z = project(frame.camera, moved_plane)  # (N, P)
         inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
-        seen_depth, seen_valid = sample_depth(frame.depth, u, v)
+        seen_depth, seen_valid, seen_du, seen_dv = sample_depth(frame, u, v)
         moved_measured = patch["measured_points"] @ rotation.T + translation
         if "consistent" not in patch:
             moved_z = moved_measured[..., 2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
             patch["consistent"] = (agree & patch["measured_valid"] & seen_valid.all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
-        return moved_plane, u, v, seen_depth, moved_measured, visible
+        return WarpedPatch(moved_plane, u, v, seen_depth, seen_du, seen_dv, moved_measured, visible)
 
     def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
-        _, u, v, seen_depth, moved_measured, visible = self._project_patch(patch, rotation, translation)
+        warped = self._project_patch(patch, rotation, translation)
         scale = patch["scale"][:, None]
-        colour = sample_image(self._frame.color, u, v)
-        rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), visible)
+        colour = sample_image(self._frame.color, warped.u, warped.v)
+        rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), warped.visible)
         depth = patch_dissimilarity(
-            (moved_measured[..., 2] / scale)[..., None], (seen_depth / scale)[..., None], self.cfg.ssim_alpha,
-            _DEPTH_C1, _DEPTH_C2,
+            (warped.moved_measured[..., 2] / scale)[..., None], (warped.seen_depth / scale)[..., None],
+            self.cfg.ssim_alpha, _DEPTH_C1, _DEPTH_C2,
         )
-        return rgb, masked_mean(depth, visible)
+        return rgb, masked_mean(depth, warped.visible)
 
     # --------------------------------------------------- Gauss-Newton residuals
     def linearise(self, pose: torch.Tensor) -> Linearisation | None:
@@ -276,38 +295,36 @@ class WarpingTerm(TrackingTerm):
             points, target, sigma = self._kp
             moved = points @ rotation.T + translation
             u, v, z = project(camera, moved)
-            d_u, d_v = projection_jacobian(camera.fx, camera.fy, moved)
-            moves = point_jacobian(moved)
+            d_u, d_v = pixel_jacobians(camera.fx, camera.fy, moved)
             scale = (sigma * self.cfg.gn_sigma_kp_px)[:, None]
             ahead = z > 0
             parts.append(Linearisation(
                 torch.cat([((u - target[:, 0]) / scale[:, 0])[ahead], ((v - target[:, 1]) / scale[:, 0])[ahead]]),
-                torch.cat([((d_u[:, None] @ moves)[:, 0] / scale)[ahead], ((d_v[:, None] @ moves)[:, 0] / scale)[ahead]]),
+                torch.cat([(d_u / scale)[ahead], (d_v / scale)[ahead]]),
                 self.cfg.gn_huber,
             ))
-        for patch in self._patches if self.enabled & {"rgb", "depth"} else ():
-            moved_plane, u, v, _, moved_measured, visible = self._project_patch(patch, rotation, translation)
+        for patch in self._gn_patches:
+            warped = self._project_patch(patch, rotation, translation)
+            visible = warped.visible
             if not visible.any():
                 continue
-            d_u, d_v = projection_jacobian(camera.fx, camera.fy, moved_plane[visible])
-            moves = point_jacobian(moved_plane[visible])  # (N, P, 3, 6)
-            pixel_u, pixel_v = (d_u[..., None, :] @ moves)[..., 0, :], (d_v[..., None, :] @ moves)[..., 0, :]  # (N, P, 6)
-            u, v = u[visible], v[visible]
+            points = warped.points[visible]
             if "rgb" in self.enabled:
-                colour, g_u, g_v = sample_with_gradient(self._frame.color, u, v)  # (N, P, C)
-                reference = patch["colour"][visible]
-                residual = (colour - colour.mean(1, keepdim=True)) - (reference - reference.mean(1, keepdim=True))
-                jacobian = g_u[..., None] * pixel_u[..., None, :] + g_v[..., None] * pixel_v[..., None, :]
+                intensity = sample_image(self._frame.intensity_with_gradients, warped.u[visible], warped.v[visible])
+                grey, g_u, g_v = intensity.unbind(-1)  # (N, P) each
+                reference = patch["intensity"][visible]
+                residual = (grey - grey.mean(1, keepdim=True)) - (reference - reference.mean(1, keepdim=True))
+                jacobian = image_jacobian(camera.fx, camera.fy, points, g_u, g_v)
                 jacobian = jacobian - jacobian.mean(1, keepdim=True)
                 parts.append(Linearisation(
                     residual.reshape(-1) / self.cfg.gn_sigma_rgb, jacobian.reshape(-1, 6) / self.cfg.gn_sigma_rgb,
                     self.cfg.gn_huber,
                 ))
             if "depth" in self.enabled:
-                seen, g_u, g_v = sample_with_gradient(self._frame.depth[..., None], u, v)
+                moved = warped.moved_measured[visible]
+                slopes = warped.seen_du[visible], warped.seen_dv[visible]
                 scale = patch["scale"][visible][:, None] * self.cfg.gn_sigma_depth
-                moved_z_jacobian = point_jacobian(moved_measured[visible])[..., 2, :]
-                residual = (moved_measured[visible][..., 2] - seen[..., 0]) / scale
-                jacobian = (moved_z_jacobian - g_u * pixel_u - g_v * pixel_v) / scale[..., None]
-                parts.append(Linearisation(residual.reshape(-1), jacobian.reshape(-1, 6), self.cfg.gn_huber))
+                residual = (moved[..., 2] - warped.seen_depth[visible]) / scale
+                jacobian = depth_jacobian(moved) - image_jacobian(camera.fx, camera.fy, points, *slopes)
+                parts.append(Linearisation(residual.reshape(-1), (jacobian / scale[..., None]).reshape(-1, 6), self.cfg.gn_huber))
         return Linearisation.concatenate(parts)
