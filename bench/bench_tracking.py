@@ -116,7 +116,7 @@ def main() -> None:
                 if row is None:
                     continue
                 results["runs"][f"{path.name}/i{interval}/{system}"] = row
-                print(f"{path.name:45s} i={interval:<3d} {system:15s} ATE {row['ate_cm']:7.2f} cm  "
+                print(f"{path.name:45s} i={interval:<3d} {system:15s} ATE {row['ate_cm']:7.3f} cm  "
                       f"FAILED {'yes' if row['failed'] else 'no ':3s}  frames {row['frames']:4d}  "
                       f"track {row['track_ms']:7.1f} ms/frame  {row.get('states', '')}", flush=True)
     if args.pairs:

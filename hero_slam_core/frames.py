@@ -40,35 +40,36 @@ class DeviceFrame:
 
     @property
     def intensity_with_gradients(self) -> torch.Tensor:
-        """(H, W, 3): grey level and its central-difference derivatives in u and v, computed once.
+        """(3, H, W) planes: grey level and its central-difference derivatives in u and v,
+        computed once.
 
         Photometric alignment samples all three at sub-pixel positions with one bilinear lookup;
         sampled central differences vary smoothly, where the bilinear interpolant's own slope
-        jumps at every pixel border. (OpenCV's filters on the host copy take a third of the
-        time torch's elementwise passes do on a CPU.)
+        jumps at every pixel border. OpenCV's filters on the host copy write each plane in place
+        (a third of the time torch's elementwise passes take on a CPU, and no interleaving copy).
         """
         if self._intensity is None:
-            grey = cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY)
-            d_u = cv2.filter2D(grey, -1, _CENTRAL_DIFFERENCE, borderType=cv2.BORDER_REPLICATE)
-            d_v = cv2.filter2D(grey, -1, _CENTRAL_DIFFERENCE.T, borderType=cv2.BORDER_REPLICATE)
-            self._intensity = torch.from_numpy(cv2.merge([grey, d_u, d_v])).to(self.color.device)
+            planes = np.empty((3, *self.color.shape[:2]), np.float32)
+            cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY, dst=planes[0])
+            for plane, kernel in ((planes[1], _CENTRAL_DIFFERENCE), (planes[2], _CENTRAL_DIFFERENCE.T)):
+                cv2.filter2D(planes[0], -1, kernel, dst=plane, borderType=cv2.BORDER_REPLICATE)
+            self._intensity = torch.from_numpy(planes).to(self.color.device)
         return self._intensity
 
     @property
     def depth_with_gradients(self) -> torch.Tensor:
-        """(H, W, 4): depth, validity (1 where measured), and the depth's central differences in
-        u and v (0 where a neighbour is missing), computed once for bilinear lookups: a sampled
-        validity below 1 marks a blend with a missing pixel."""
+        """(4, H, W) planes: depth, validity (1 where measured), and the depth's central
+        differences in u and v (0 where a neighbour is missing), computed once for bilinear
+        lookups: a sampled validity below 1 marks a blend with a missing pixel."""
         if self._depth_samples is None:
-            depth = self.depth.cpu().numpy()
-            valid = (depth > 0).astype(np.float32)
-            gradients = []
-            for kernel in (_CENTRAL_DIFFERENCE, _CENTRAL_DIFFERENCE.T):
-                difference = cv2.filter2D(depth, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-                neighbours = cv2.erode(valid, np.ones(kernel.shape, np.uint8), borderType=cv2.BORDER_CONSTANT,
-                                       borderValue=0)
-                gradients.append(difference * neighbours)
-            self._depth_samples = torch.from_numpy(cv2.merge([depth, valid, *gradients])).to(self.depth.device)
+            planes = np.empty((4, *self.depth.shape), np.float32)
+            planes[0] = self.depth.cpu().numpy()
+            np.greater(planes[0], 0, out=planes[1])
+            for plane, kernel in ((planes[2], _CENTRAL_DIFFERENCE), (planes[3], _CENTRAL_DIFFERENCE.T)):
+                cv2.filter2D(planes[0], -1, kernel, dst=plane, borderType=cv2.BORDER_CONSTANT)
+                plane *= cv2.erode(planes[1], np.ones(kernel.shape, np.uint8), borderType=cv2.BORDER_CONSTANT,
+                                   borderValue=0)
+            self._depth_samples = torch.from_numpy(planes).to(self.depth.device)
         return self._depth_samples
 
     @property

@@ -305,7 +305,7 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
     assert {(39, 30), (41, 30)} & picked  # beside the second dot (slope 0.25 left or right)
     assert not {(19, 10), (21, 10)} & picked  # the first dot's left/right neighbours lack depth
     assert {(20, 9), (20, 11)} & picked  # so its vertical neighbours are chosen
-    slopes = frame.intensity_with_gradients[v, u, 1:].norm(dim=-1)
+    slopes = frame.intensity_with_gradients[1:, v, u].norm(dim=0)
     assert bool((depth[v.numpy(), u.numpy()] > 0).all()) and float(slopes.max()) == pytest.approx(0.25)
 
 

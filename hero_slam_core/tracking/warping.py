@@ -40,15 +40,20 @@ _GRAZING_COSINE = 0.15  # patches seen this obliquely in the reference have unre
 _DEPTH_C1, _DEPTH_C2 = 1e-4, 1e-4
 
 
+def sample_planes(planes: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of (C, H, W) image planes at pixel positions (any shape) -> (..., C)."""
+    c, h, w = planes.shape
+    grid = torch.stack([u / (w - 1) * 2 - 1, v / (h - 1) * 2 - 1], dim=-1).reshape(1, 1, -1, 2)
+    out = F.grid_sample(planes[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out[0, :, 0].T.reshape(*u.shape, c)
+
+
 def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Bilinear samples of an (H, W, C) image at pixel positions (any shape) -> (..., C).
 
     Sampling a channel-first view costs far less than copying the image channel-first.
     """
-    h, w, c = image.shape
-    grid = torch.stack([u / (w - 1) * 2 - 1, v / (h - 1) * 2 - 1], dim=-1).reshape(1, 1, -1, 2)
-    out = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
-    return out[0, :, 0].T.reshape(*u.shape, c)
+    return sample_planes(image.permute(2, 0, 1), u, v)
 
 
 class WarpedPatch(NamedTuple):
@@ -68,7 +73,7 @@ def sample_depth(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor) -> tuple[
     """Bilinear depth at pixel positions, whether it blends measured pixels only (a blend with
     a missing pixel is no measurement), and its derivatives in u and v; differentiable in
     ``u``, ``v``."""
-    depth, valid, d_u, d_v = sample_image(frame.depth_with_gradients, u, v).unbind(-1)
+    depth, valid, d_u, d_v = sample_planes(frame.depth_with_gradients, u, v).unbind(-1)
     return depth, valid > 0.999, d_u, d_v
 
 
@@ -99,8 +104,8 @@ def _steepest_in_cells(frame: DeviceFrame, count: int, margin: int) -> tuple[tor
     h, w = frame.depth.shape
     cell = max(1, int(((h - 2 * margin) * (w - 2 * margin) / max(count, 1)) ** 0.5))
     rows, cols = (h - 2 * margin) // cell, (w - 2 * margin) // cell
-    samples = frame.intensity_with_gradients[margin : margin + rows * cell, margin : margin + cols * cell]
-    slope = samples[..., 1] ** 2 + samples[..., 2] ** 2
+    samples = frame.intensity_with_gradients[:, margin : margin + rows * cell, margin : margin + cols * cell]
+    slope = samples[1] ** 2 + samples[2] ** 2
     depth = frame.depth[margin : margin + rows * cell, margin : margin + cols * cell]
     slope = torch.where(depth > 0, slope, torch.full_like(slope, -1.0))
     cells = slope.reshape(rows, cell, cols, cell).permute(0, 2, 1, 3).reshape(rows, cols, cell * cell)
@@ -199,7 +204,7 @@ class WarpingTerm(TrackingTerm):
                 "measured_points": dirs * measured_z[..., None],
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
-                "intensity": ref.intensity_with_gradients[pv, pu, 0],
+                "intensity": ref.intensity_with_gradients[0, pv, pu],
                 "scale": centre_z,
             })
         return patches
@@ -310,7 +315,7 @@ class WarpingTerm(TrackingTerm):
                 continue
             points = warped.points[visible]
             if "rgb" in self.enabled:
-                intensity = sample_image(self._frame.intensity_with_gradients, warped.u[visible], warped.v[visible])
+                intensity = sample_planes(self._frame.intensity_with_gradients, warped.u[visible], warped.v[visible])
                 grey, g_u, g_v = intensity.unbind(-1)  # (N, P) each
                 reference = patch["intensity"][visible]
                 residual = (grey - grey.mean(1, keepdim=True)) - (reference - reference.mean(1, keepdim=True))
