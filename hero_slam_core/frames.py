@@ -72,6 +72,19 @@ class DeviceFrame:
             self._depth_samples = torch.from_numpy(planes).to(self.depth.device)
         return self._depth_samples
 
+    def compute_lookups(self) -> None:
+        """Fill both lookup plane caches now (a live tracker does it in its prepare thread)."""
+        _ = self.intensity_with_gradients, self.depth_with_gradients
+
+    def release_depth_lookups(self) -> None:
+        """Free the depth planes (5 MB): only the frame being tracked samples them."""
+        self._depth_samples = None
+
+    def release_lookups(self) -> None:
+        """Free all lookup planes (9 MB), for a frame kept only as a keyframe; they are
+        recomputed if it serves as a reference again."""
+        self._depth_samples = self._intensity = None
+
     @property
     def valid_fraction(self) -> float:
         """Share of pixels with depth, computed once (tracking asks for it on every frame)."""

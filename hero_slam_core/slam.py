@@ -229,7 +229,11 @@ class Slam:
             reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"
             return PreparedFrame(frame, None, None, skip_reason=reason)
         device_frame = DeviceFrame.from_frame(frame, self.device, valid_fraction=valid)
-        features = self.association.detect(frame.color) if self.association is not None else None
+        features = None
+        if self.association is not None:
+            features = self.association.detect(frame.color)
+            if {"rgb", "depth"} & set(self.cfg.warping.losses):
+                device_frame.compute_lookups()  # the patch residuals' sampling planes
         return PreparedFrame(frame, device_frame, features, prepare_ms=1000 * (time.perf_counter() - start))
 
     def process(self, frame: Frame | PreparedFrame, initial_pose: np.ndarray | None = None) -> FrameResult:
@@ -257,6 +261,7 @@ class Slam:
 
         start = time.perf_counter()
         result, message, tracked_against = self._track(device_frame, features)
+        device_frame.release_depth_lookups()
         track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
         if message:
@@ -341,6 +346,19 @@ class Slam:
     def _keep_reference(
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
         tracked_against: int | None, inliers: int = 0,
+    ) -> None:
+        """Choose the reference (below) and free the lookup planes of frames that are neither
+        the reference nor its successor (keyframes kept for relocalisation hold many frames)."""
+        held = [view.frame for view in (self._reference, self._supported) if view is not None] + [frame]
+        self._choose_reference(frame, raw, features, pose, keyframe, tracked_against, inliers)
+        kept = {id(view.frame) for view in (self._reference, self._supported) if view is not None}
+        for candidate in held:
+            if id(candidate) not in kept:
+                candidate.release_lookups()
+
+    def _choose_reference(
+        self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
+        tracked_against: int | None, inliers: int,
     ) -> None:
         """Keep the reference while this frame still shares enough verified matches with it.
 

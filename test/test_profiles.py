@@ -255,6 +255,24 @@ def test_reference_is_kept_while_it_supports_the_frames(room):
     assert runs[0.7][1] <= runs[1.0][1] + 0.05, runs
 
 
+def test_only_the_reference_keeps_its_lookup_planes(room):
+    """The sampling planes (9 MB a frame) stay with the reference and its successor only: the
+    keyframes kept for relocalisation free theirs, and no tracked frame keeps its depth planes."""
+    slam = Slam(profile_config("feature_metric"), room.camera)
+    for i in range(len(room)):
+        slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None)
+    holders = {id(view.frame) for view in (slam._reference, slam._supported) if view is not None}
+    keyframes = list(slam.relocaliser.views)
+    assert len(keyframes) >= 2 and any(id(view.frame) not in holders for view in keyframes)
+    for view in keyframes:
+        assert view.frame._depth_samples is None
+        assert (view.frame._intensity is not None) == (id(view.frame) in holders)
+    assert slam._reference.frame._intensity is not None
+    # A released keyframe still serves as a reference: its planes come back on demand.
+    released = next(view for view in keyframes if id(view.frame) not in holders)
+    assert released.frame.intensity_with_gradients.shape == (3, *released.frame.depth.shape)
+
+
 def test_rendering_profile_builds_no_front_end(small_room):
     slam, results, tracked = run_slam(profile_config("rendering", quick=True), small_room, frames=3)
     assert slam.association is None and slam.relocaliser is None
