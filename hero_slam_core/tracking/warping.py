@@ -149,10 +149,16 @@ class WarpingTerm(TrackingTerm):
             self._dense_target = dense.sample(self._kp[1]) if dense is not None else None
         self._patches, self._gn_patches = [], []
         if self.enabled & {"rgb", "depth"}:
-            sets = [(self.cfg.n_patches, size) for size in self.cfg.patch_sizes]
-            sets.append((self.cfg.gn_patches, self.cfg.gn_patch_size))
-            patches = self._prepare_patches(ref, corr if have_keypoints else None, sets)
-            self._patches, self._gn_patches = patches[:-1], patches[-1:]
+            verified, cfg = (corr if have_keypoints else None), self.cfg
+            if cfg.gn_patches == cfg.n_patches:  # one list of centres, normals and planes for both
+                sizes = list(dict.fromkeys([*cfg.patch_sizes, cfg.gn_patch_size]))
+                by_size = dict(zip(sizes, self._prepare_patches(ref, verified, cfg.n_patches, sizes)))
+                if by_size:
+                    self._patches = [by_size[size] for size in cfg.patch_sizes]
+                    self._gn_patches = [by_size[cfg.gn_patch_size]]
+            else:  # each count its own grid: the steepest pixel of a coarser cell is a stronger one
+                self._patches = self._prepare_patches(ref, verified, cfg.n_patches, cfg.patch_sizes)
+                self._gn_patches = self._prepare_patches(ref, verified, cfg.gn_patches, [cfg.gn_patch_size])
         self._ready = self._kp is not None or bool(self._patches)
         return self._ready
 
@@ -176,12 +182,10 @@ class WarpingTerm(TrackingTerm):
         inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
         return u[inside], v[inside]
 
-    def _prepare_patches(self, ref: DeviceFrame, corr, sets: list[tuple[int, int]]) -> list[dict[str, torch.Tensor]]:
-        """A patch set per (count, size): the first ``count`` of one list of centres (so the sets
-        share their normals and depth planes), lifted onto their depth planes; none with too
-        few usable centres."""
-        count = max(n for n, _ in sets)
-        u, v = self._patch_centres(ref, corr, count, max(size for _, size in sets) // 2 + self.cfg.normal_step + 1)
+    def _prepare_patches(self, ref: DeviceFrame, corr, count: int, sizes: list[int]) -> list[dict[str, torch.Tensor]]:
+        """``count`` patches of each size around the same centres, lifted onto their depth
+        planes; none with too few usable centres."""
+        u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 + self.cfg.normal_step + 1)
         normal, ok = depth_normals(ref, u, v, self.cfg.normal_step)
         centre_z = ref.depth[v, u]
         centre_dir = pixel_directions(ref.camera, u.float(), v.float())
@@ -192,12 +196,12 @@ class WarpingTerm(TrackingTerm):
             return []
         plane_d = (normal * centre_dir * centre_z[:, None]).sum(-1)  # n . X = d, X the centre point
         patches = []
-        for n, size in sets:
+        for size in sizes:
             r = torch.arange(size, device=u.device) - size // 2
             dv, du = torch.meshgrid(r, r, indexing="ij")
-            pu, pv = u[:n, None] + du.reshape(-1), v[:n, None] + dv.reshape(-1)  # (N, P)
+            pu, pv = u[:, None] + du.reshape(-1), v[:, None] + dv.reshape(-1)  # (N, P)
             dirs = pixel_directions(ref.camera, pu.float(), pv.float())  # (N, P, 3)
-            on_plane = dirs * (plane_d[:n, None] / (dirs * normal[:n, None]).sum(-1).clamp_max(-1e-6))[..., None]
+            on_plane = dirs * (plane_d[:, None] / (dirs * normal[:, None]).sum(-1).clamp_max(-1e-6))[..., None]
             measured_z = ref.depth[pv, pu]
             patches.append({
                 "plane_points": on_plane,
@@ -205,7 +209,7 @@ class WarpingTerm(TrackingTerm):
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
                 "intensity": ref.intensity_with_gradients[0, pv, pu],
-                "scale": centre_z[:n],
+                "scale": centre_z,
             })
         return patches
 
