@@ -157,7 +157,7 @@ class WarpingConfig:
     # number; the losses only score the result), the noise sigma that scales each residual
     # family (grey level 0-1 after removing each patch's mean; depth relative to the patch's
     # depth; keypoints in pixels at their pyramid level) and a Huber threshold.
-    gn_patches: int = 256
+    gn_patches: int = 384
     gn_patch_size: int = 5
     gn_sigma_rgb: float = 0.01
     gn_sigma_depth: float = 0.01

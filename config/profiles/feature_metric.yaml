@@ -13,6 +13,7 @@ warping:
   # One set of 256 3x3 patches for the refinement and the losses (prepared once) keeps a live
   # frame within budget (28 ms median on the 2-core machine, where 5x5 refinement patches took
   # 31-34 ms): dev-fr2desk / dev-fr1xyz every 5th frame ATE 0.107 / 0.226 cm, against
-  # 0.094 / 0.190 cm with the 5x5 patches the hybrid profile uses.
+  # 0.094 / 0.190 cm with 256 5x5 patches (the hybrid profile refines on 384 of those).
   n_patches: 256
+  gn_patches: 256
   gn_patch_size: 3
