@@ -51,25 +51,13 @@ class Linearisation:
         )
 
 
-def pixel_jacobians(fx: float, fy: float, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """d u / d xi and d v / d xi (..., 6) of the projections of current-camera points (..., 3)
-    under ``T exp(xi)``, in closed form (the chain through the 3x6 point Jacobian, multiplied
-    out, costs a few elementwise products instead of batched small matrix products)."""
-    x, y = points[..., 0], points[..., 1]
-    inv_z = 1 / points[..., 2].clamp_min(1e-6)
-    xn, yn = x * inv_z, y * inv_z
-    zero = torch.zeros_like(xn)
-    d_u = fx * torch.stack([xn * yn, -1 - xn * xn, yn, -inv_z, zero, xn * inv_z], dim=-1)
-    d_v = fy * torch.stack([1 + yn * yn, -xn * yn, -xn, zero, -inv_z, yn * inv_z], dim=-1)
-    return d_u, d_v
-
-
 def image_jacobian(
     fx: float, fy: float, points: torch.Tensor, slope_u: torch.Tensor, slope_v: torch.Tensor
 ) -> torch.Tensor:
     """d I(pi(X)) / d xi (..., 6) of an image with slopes ``slope_u``, ``slope_v`` (...) at the
-    projections of current-camera points (..., 3): :func:`pixel_jacobians` contracted with the
-    slopes, without forming either pixel Jacobian (the dense residuals' hot path)."""
+    projections of current-camera points (..., 3) under ``T exp(xi)``, in closed form (the chain
+    through the 3x6 point Jacobian, multiplied out: a few elementwise products instead of
+    batched small matrix products). Slopes (1, 0) and (0, 1) give d u / d xi and d v / d xi."""
     inv_z = 1 / points[..., 2].clamp_min(1e-6)
     xn, yn = points[..., 0] * inv_z, points[..., 1] * inv_z
     a, b = fx * slope_u, fy * slope_v

@@ -28,7 +28,7 @@ from ..config import WarpingConfig
 from ..frames import DeviceFrame
 from ..geometry import invert_pose, pixel_directions, project
 from ..losses import masked_mean, patch_dissimilarity
-from .gauss_newton import Linearisation, depth_jacobian, image_jacobian, pixel_jacobians
+from .gauss_newton import Linearisation, depth_jacobian, image_jacobian
 from .terms import TrackingContext, TrackingTerm
 
 _MIN_KEYPOINTS = 6
@@ -304,7 +304,9 @@ class WarpingTerm(TrackingTerm):
             points, target, sigma = self._kp
             moved = points @ rotation.T + translation
             u, v, z = project(camera, moved)
-            d_u, d_v = pixel_jacobians(camera.fx, camera.fy, moved)
+            one, zero = torch.ones_like(u), torch.zeros_like(u)
+            d_u = image_jacobian(camera.fx, camera.fy, moved, one, zero)  # pixel u's own slope is 1
+            d_v = image_jacobian(camera.fx, camera.fy, moved, zero, one)
             scale = (sigma * self.cfg.gn_sigma_kp_px)[:, None]
             ahead = z > 0
             parts.append(Linearisation(
