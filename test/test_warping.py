@@ -232,8 +232,10 @@ def test_patch_residual_jacobians_match_finite_differences(loss):
     direction."""
     term, _ = room_patch_term(WarpingConfig(losses=[loss]), blur=1.5)
     pose = update_pose(CUR_POSE, torch.tensor([0.002, -0.001, 0.001]), torch.tensor([0.003, 0.002, -0.002]))
-    analytic = term.linearise(pose).jacobian
-    numeric = numeric_jacobian(term, pose, 1e-4)
+    rows = term.linearise(pose)
+    counted = rows.mask if rows.mask is not None else torch.ones(len(rows.residuals), dtype=torch.bool)
+    assert int(counted.sum()) > 100
+    analytic, numeric = rows.jacobian[counted], numeric_jacobian(term, pose, 1e-4)[counted]
     cosine = torch.nn.functional.cosine_similarity(analytic, numeric, dim=0)
     assert bool((cosine > 0.98).all()), cosine
 
@@ -288,6 +290,23 @@ def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     assert accepted == 0 and torch.equal(pose, start)
 
 
+def test_masked_rows_take_no_part_in_the_cost_or_the_weights():
+    """Rows of patches out of view stay in place, masked: the cost is the mean over the
+    counted rows, their weights are zero, and with no row counted a step is never accepted."""
+    gen = torch.Generator().manual_seed(0)
+    residuals, jacobian = torch.randn(30, generator=gen), torch.randn(30, 6, generator=gen)
+    mask = torch.arange(30) < 20
+    wild = residuals.clone()
+    wild[20:] = 1e4  # garbage where the mask is off
+    masked = Linearisation(wild, jacobian, 2.0, mask)
+    counted = Linearisation(residuals[:20], jacobian[:20], 2.0)
+    assert masked.rows == 20 and masked.cost() == pytest.approx(counted.cost(), rel=1e-6)
+    assert torch.equal(masked.weights[20:], torch.zeros(10)) and torch.allclose(masked.weights[:20], counted.weights)
+    both = Linearisation.concatenate([masked, counted])
+    assert both.rows == 40 and both.cost() == pytest.approx(counted.cost(), rel=1e-6)
+    assert Linearisation(wild, jacobian, 2.0, torch.zeros(30, dtype=torch.bool)).cost() == float("inf")
+
+
 def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
     """Each grid cell contributes its steepest grey-level pixel; a cell whose steepest pixel has
     no depth gives its steepest pixel with depth instead."""
@@ -320,7 +339,7 @@ def test_refinement_solves_its_own_denser_patch_set():
                                                 gn_patch_size=size))
         (losses_patches,) = term._patches  # one size, at most 32 centres (some fall on grazing walls)
         assert losses_patches["plane_points"].shape[1] == 9 and 16 <= losses_patches["plane_points"].shape[0] <= 32
-        rows[count] = len(term.linearise(start).residuals)
+        rows[count] = term.linearise(start).rows
         refined, _ = refine_pose(start, term.linearise, 8)
         errors[count] = pose_error(refined, CUR_POSE)
     assert errors[256][0] < 0.1 and errors[256][1] < 0.05 and errors[32][0] > 2 * errors[256][0], errors

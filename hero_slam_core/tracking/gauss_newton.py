@@ -23,41 +23,65 @@ from ..geometry import orthonormalise, se3_exp
 
 @dataclass
 class Linearisation:
-    """Robust residual rows at one pose: ``residuals`` in units of their noise sigma."""
+    """Robust residual rows at one pose: ``residuals`` in units of their noise sigma.
+
+    ``mask`` marks the rows that count (None: all). A term keeps rows of patches out of view
+    in place and masks them, which costs less than gathering the visible ones (on a CPU the
+    warping residuals are a few thousand rows: the count of tensor operations sets the time).
+    """
 
     residuals: torch.Tensor  # (M,)
     jacobian: torch.Tensor  # (M, 6) d residual / d xi
     huber: float  # robust threshold, in sigmas
+    mask: torch.Tensor | None = None  # (M,) bool
 
     @property
     def weights(self) -> torch.Tensor:
-        """Iteratively reweighted least squares weights of the Huber cost."""
+        """Iteratively reweighted least squares weights of the Huber cost (0 on masked rows)."""
         magnitude = self.residuals.abs()
-        return torch.where(magnitude <= self.huber, torch.ones_like(magnitude), self.huber / magnitude.clamp_min(1e-12))
+        weights = self.huber / magnitude.clamp_min(self.huber)  # 1 inside the threshold
+        return weights if self.mask is None else weights * self.mask
+
+    @property
+    def rows(self) -> int:
+        """Rows that count."""
+        return len(self.residuals) if self.mask is None else int(self.mask.sum())
 
     def cost(self) -> float:
-        """Mean Huber cost per row (a mean, since a step may move rows in or out of view)."""
+        """Mean Huber cost per counted row (a mean, since a step may move rows in or out of
+        view); infinite when no row counts."""
         magnitude = self.residuals.abs()
         rho = torch.where(magnitude <= self.huber, 0.5 * magnitude**2, self.huber * (magnitude - 0.5 * self.huber))
-        return float(rho.mean())
+        if self.mask is None:
+            return float(rho.mean()) if len(rho) else float("inf")
+        count = float(self.mask.sum())
+        return float((rho * self.mask).sum()) / count if count else float("inf")
 
     @staticmethod
     def concatenate(parts: list[Linearisation | None]) -> Linearisation | None:
         parts = [p for p in parts if p is not None and len(p.residuals)]
         if not parts:
             return None
+        if len(parts) == 1:
+            return parts[0]
+        masks = None
+        if any(p.mask is not None for p in parts):
+            masks = torch.cat([p.mask if p.mask is not None else torch.ones_like(p.residuals, dtype=torch.bool)
+                               for p in parts])
         return Linearisation(
-            torch.cat([p.residuals for p in parts]), torch.cat([p.jacobian for p in parts]), parts[0].huber
+            torch.cat([p.residuals for p in parts]), torch.cat([p.jacobian for p in parts]), parts[0].huber, masks
         )
 
 
 def image_jacobian(
     fx: float, fy: float, points: torch.Tensor, slope_u: torch.Tensor, slope_v: torch.Tensor
 ) -> torch.Tensor:
-    """d I(pi(X)) / d xi (..., 6) of an image with slopes ``slope_u``, ``slope_v`` (...) at the
+    """d I(pi(X)) / d xi (..., 6) of an image with slopes ``slope_u``, ``slope_v`` at the
     projections of current-camera points (..., 3) under ``T exp(xi)``, in closed form (the chain
     through the 3x6 point Jacobian, multiplied out: a few elementwise products instead of
-    batched small matrix products). Slopes (1, 0) and (0, 1) give d u / d xi and d v / d xi."""
+    batched small matrix products). Slopes (1, 0) and (0, 1) give d u / d xi and d v / d xi.
+    The slopes broadcast against the points' leading shape: slopes of several images stacked
+    in front, (K, ...), give their K Jacobians from one call."""
     inv_z = 1 / points[..., 2].clamp_min(1e-6)
     xn, yn = points[..., 0] * inv_z, points[..., 1] * inv_z
     a, b = fx * slope_u, fy * slope_v
@@ -96,7 +120,7 @@ def refine_pose(
         step = torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient)
         if not bool(torch.isfinite(step).all()):
             break
-        candidate = orthonormalise(pose @ se3_exp(step))
+        candidate = pose @ se3_exp(step)  # exp is a rotation: re-projected once, at the end
         trial = linearise(candidate)
         trial_cost = trial.cost() if trial is not None else float("inf")
         if trial_cost < cost:
@@ -106,4 +130,4 @@ def refine_pose(
                 break
         else:
             damping *= 10
-    return pose, accepted
+    return (orthonormalise(pose) if accepted else pose), accepted

@@ -40,12 +40,17 @@ _GRAZING_COSINE = 0.15  # patches seen this obliquely in the reference have unre
 _DEPTH_C1, _DEPTH_C2 = 1e-4, 1e-4
 
 
-def sample_planes(planes: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of (C, H, W) image planes at pixel positions (any shape) -> (..., C)."""
-    c, h, w = planes.shape
-    grid = torch.stack([u / (w - 1) * 2 - 1, v / (h - 1) * 2 - 1], dim=-1).reshape(1, 1, -1, 2)
+def pixel_grid(u: torch.Tensor, v: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """``grid_sample``'s normalised coordinates (1, 1, n, 2) of pixel positions (any shape):
+    built once, it serves every set of planes sampled at those positions."""
+    return torch.stack([u * (2 / (width - 1)) - 1, v * (2 / (height - 1)) - 1], dim=-1).reshape(1, 1, -1, 2)
+
+
+def sample_planes(planes: torch.Tensor, grid: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """Bilinear samples (C, *shape) of (C, H, W) image planes at a :func:`pixel_grid` of
+    ``shape`` positions; channel first, so that each channel is a contiguous tensor."""
     out = F.grid_sample(planes[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
-    return out[0, :, 0].T.reshape(*u.shape, c)
+    return out[0, :, 0].reshape(planes.shape[0], *shape)
 
 
 def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -53,7 +58,8 @@ def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch
 
     Sampling a channel-first view costs far less than copying the image channel-first.
     """
-    return sample_planes(image.permute(2, 0, 1), u, v)
+    h, w = image.shape[:2]
+    return sample_planes(image.permute(2, 0, 1), pixel_grid(u, v, w, h), u.shape).movedim(0, -1)
 
 
 class WarpedPatch(NamedTuple):
@@ -62,19 +68,12 @@ class WarpedPatch(NamedTuple):
     points: torch.Tensor  # (N, P, 3) plane points in the current camera
     u: torch.Tensor  # (N, P) their pixels
     v: torch.Tensor
+    grid: torch.Tensor  # their pixel_grid, for sampling more planes there
     seen_depth: torch.Tensor  # (N, P) depth the current frame measures there
     seen_du: torch.Tensor  # (N, P) its derivatives in u and v
     seen_dv: torch.Tensor
     moved_measured: torch.Tensor  # (N, P, 3) the reference's measured points, moved
     visible: torch.Tensor  # (N,) patches inside, on valid depth, not occluded
-
-
-def sample_depth(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """Bilinear depth at pixel positions, whether it blends measured pixels only (a blend with
-    a missing pixel is no measurement), and its derivatives in u and v; differentiable in
-    ``u``, ``v``."""
-    depth, valid, d_u, d_v = sample_planes(frame.depth_with_gradients, u, v).unbind(-1)
-    return depth, valid > 0.999, d_u, d_v
 
 
 def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,6 +136,7 @@ class WarpingTerm(TrackingTerm):
         self._ref_pose = context.reference_pose
         have_keypoints = corr is not None and corr.verified and corr.n_inliers >= _MIN_KEYPOINTS
         self._kp = None
+        self._unit_slopes = torch.eye(2, device=device)[:, :, None]  # (2, 2, 1): (1, 0) and (0, 1) as columns
         if have_keypoints and self.enabled & {"kp", "feat"}:
             inliers = torch.from_numpy(corr.inliers).to(device)
             self._kp = (
@@ -203,12 +203,13 @@ class WarpingTerm(TrackingTerm):
             dirs = pixel_directions(ref.camera, pu.float(), pv.float())  # (N, P, 3)
             on_plane = dirs * (plane_d[:, None] / (dirs * normal[:, None]).sum(-1).clamp_max(-1e-6))[..., None]
             measured_z = ref.depth[pv, pu]
+            intensity = ref.intensity_with_gradients[0, pv, pu]
             patches.append({
                 "plane_points": on_plane,
                 "measured_points": dirs * measured_z[..., None],
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
-                "intensity": ref.intensity_with_gradients[0, pv, pu],
+                "intensity_centred": intensity - intensity.mean(1, keepdim=True),
                 "scale": centre_z,
             })
         return patches
@@ -268,19 +269,21 @@ class WarpingTerm(TrackingTerm):
         moved_plane = patch["plane_points"] @ rotation.T + translation
         u, v, z = project(frame.camera, moved_plane)  # (N, P)
         inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
-        seen_depth, seen_valid, seen_du, seen_dv = sample_depth(frame, u, v)
+        grid = pixel_grid(u, v, w, h)
+        # Depth, validity (a blend with a missing pixel is no measurement) and depth slopes.
+        seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, grid, u.shape)
         moved_measured = patch["measured_points"] @ rotation.T + translation
         if "consistent" not in patch:
             moved_z = moved_measured[..., 2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
-            patch["consistent"] = (agree & patch["measured_valid"] & seen_valid.all(-1)).detach()
+            patch["consistent"] = (agree & patch["measured_valid"] & (seen_valid > 0.999).all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
-        return WarpedPatch(moved_plane, u, v, seen_depth, seen_du, seen_dv, moved_measured, visible)
+        return WarpedPatch(moved_plane, u, v, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
 
     def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
         warped = self._project_patch(patch, rotation, translation)
         scale = patch["scale"][:, None]
-        colour = sample_image(self._frame.color, warped.u, warped.v)
+        colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.u.shape).movedim(0, -1)
         rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), warped.visible)
         depth = patch_dissimilarity(
             (warped.moved_measured[..., 2] / scale)[..., None], (warped.seen_depth / scale)[..., None],
@@ -304,38 +307,38 @@ class WarpingTerm(TrackingTerm):
             points, target, sigma = self._kp
             moved = points @ rotation.T + translation
             u, v, z = project(camera, moved)
-            one, zero = torch.ones_like(u), torch.zeros_like(u)
-            d_u = image_jacobian(camera.fx, camera.fy, moved, one, zero)  # pixel u's own slope is 1
-            d_v = image_jacobian(camera.fx, camera.fy, moved, zero, one)
-            scale = (sigma * self.cfg.gn_sigma_kp_px)[:, None]
-            ahead = z > 0
+            # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1).
+            jacobian = image_jacobian(camera.fx, camera.fy, moved, self._unit_slopes[0], self._unit_slopes[1])
+            scale = sigma * self.cfg.gn_sigma_kp_px
             parts.append(Linearisation(
-                torch.cat([((u - target[:, 0]) / scale[:, 0])[ahead], ((v - target[:, 1]) / scale[:, 0])[ahead]]),
-                torch.cat([(d_u / scale)[ahead], (d_v / scale)[ahead]]),
-                self.cfg.gn_huber,
+                torch.cat([(u - target[:, 0]) / scale, (v - target[:, 1]) / scale]),
+                (jacobian / scale[:, None]).reshape(-1, 6), self.cfg.gn_huber, (z > 0).repeat(2),
             ))
+        rgb, depth = "rgb" in self.enabled, "depth" in self.enabled
         for patch in self._gn_patches:
             warped = self._project_patch(patch, rotation, translation)
-            visible = warped.visible
-            if not visible.any():
-                continue
-            points = warped.points[visible]
-            if "rgb" in self.enabled:
-                intensity = sample_planes(self._frame.intensity_with_gradients, warped.u[visible], warped.v[visible])
-                grey, g_u, g_v = intensity.unbind(-1)  # (N, P) each
-                reference = patch["intensity"][visible]
-                residual = (grey - grey.mean(1, keepdim=True)) - (reference - reference.mean(1, keepdim=True))
-                jacobian = image_jacobian(camera.fx, camera.fy, points, g_u, g_v)
-                jacobian = jacobian - jacobian.mean(1, keepdim=True)
+            rows = warped.visible[:, None].expand(warped.u.shape).reshape(-1)
+            # One image Jacobian call for the grey-level and the depth slopes.
+            slopes_u, slopes_v = [], []
+            if rgb:
+                grey, grey_du, grey_dv = sample_planes(self._frame.intensity_with_gradients, warped.grid, warped.u.shape)
+                slopes_u.append(grey_du)
+                slopes_v.append(grey_dv)
+            if depth:
+                slopes_u.append(warped.seen_du)
+                slopes_v.append(warped.seen_dv)
+            jacobians = image_jacobian(camera.fx, camera.fy, warped.points, torch.stack(slopes_u), torch.stack(slopes_v))
+            if rgb:
+                residual = grey - grey.mean(1, keepdim=True) - patch["intensity_centred"]
+                jacobian = jacobians[0] - jacobians[0].mean(1, keepdim=True)
+                sigma = self.cfg.gn_sigma_rgb
                 parts.append(Linearisation(
-                    residual.reshape(-1) / self.cfg.gn_sigma_rgb, jacobian.reshape(-1, 6) / self.cfg.gn_sigma_rgb,
-                    self.cfg.gn_huber,
+                    residual.reshape(-1) / sigma, jacobian.reshape(-1, 6) / sigma, self.cfg.gn_huber, rows,
                 ))
-            if "depth" in self.enabled:
-                moved = warped.moved_measured[visible]
-                slopes = warped.seen_du[visible], warped.seen_dv[visible]
-                scale = patch["scale"][visible][:, None] * self.cfg.gn_sigma_depth
-                residual = (moved[..., 2] - warped.seen_depth[visible]) / scale
-                jacobian = depth_jacobian(moved) - image_jacobian(camera.fx, camera.fy, points, *slopes)
-                parts.append(Linearisation(residual.reshape(-1), (jacobian / scale[..., None]).reshape(-1, 6), self.cfg.gn_huber))
+            if depth:
+                moved = warped.moved_measured
+                scale = patch["scale"][:, None] * self.cfg.gn_sigma_depth
+                residual = (moved[..., 2] - warped.seen_depth) / scale
+                jacobian = (depth_jacobian(moved) - jacobians[-1]) / scale[..., None]
+                parts.append(Linearisation(residual.reshape(-1), jacobian.reshape(-1, 6), self.cfg.gn_huber, rows))
         return Linearisation.concatenate(parts)
