@@ -74,7 +74,8 @@ class Tracker:
         best_loss, best_pose, best_terms = float("inf"), initial_pose.clone(), {}
         last = self.cfg.iterations - 1
         for iteration in range(self.cfg.iterations):
-            with self.lock:
+            scoring_only = iteration == last and self.cfg.keep_best  # no step follows: no graph needed
+            with self.lock, torch.set_grad_enabled(not scoring_only):
                 pose = update_pose(initial_pose, rot, trans)
                 terms = {}
                 for term in active:
@@ -84,7 +85,7 @@ class Tracker:
                 if value < best_loss or not self.cfg.keep_best:
                     best_loss, best_pose = value, pose.detach().clone()
                     best_terms = {k: float(v.detach()) for k, v in terms.items()}
-                if iteration == last and self.cfg.keep_best:
+                if scoring_only:
                     break  # a step from here would never be evaluated
                 optimiser.zero_grad(set_to_none=True)
                 total.backward()
