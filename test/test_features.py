@@ -118,32 +118,51 @@ def test_to_gray_uint8_uses_itu601_weights_and_clips():
 # ------------------------------------------------------------------------ mutual + ratio
 
 
-def knn(query: int, *pairs) -> list:
-    """Candidate list of one query: (train index, distance) pairs, best first."""
-    return [cv2.DMatch(query, train, float(distance)) for train, distance in pairs]
-
-
 def test_mutual_ratio_keeps_clear_mutual_matches_only():
-    forward = [
-        knn(0, (0, 10), (1, 40)),  # clear and mutual: kept
-        knn(1, (1, 20), (2, 22)),  # ambiguous: 20 > 0.8 * 22, dropped by the ratio test
-        knn(2, (0, 12), (2, 50)),  # clear, but b0's best match is a0: not mutual, dropped
-        knn(3, (3, 5)),  # a single candidate has no ratio to test: kept when mutual
-        [],  # no candidate at all
-        knn(5, (2, 8), (3, 10)),  # 8 == 0.8 * 10: at the threshold, kept
-    ]
-    backward = [knn(0, (0, 10)), knn(1, (1, 20)), knn(2, (5, 8)), knn(3, (3, 5))]
-    pairs = mutual_ratio_matches(forward, backward, ratio=0.8)
+    # Each a's two nearest b's (best first) and their distances; each b's nearest a.
+    nearest = np.array([[0, 1], [1, 2], [0, 2], [3, 0], [2, 3]])
+    distances = np.array([
+        [10, 40],  # a0 -> b0: clear and mutual: kept
+        [20, 22],  # a1 -> b1: ambiguous, 20 > 0.8 * 22: dropped by the ratio test
+        [12, 50],  # a2 -> b0: clear, but b0's nearest is a0: not mutual, dropped
+        [5, 60],  # a3 -> b3: kept
+        [8, 10],  # a4 -> b2: 8 == 0.8 * 10, at the threshold: kept
+    ])
+    backward = np.array([0, 1, 4, 3])
+    pairs = mutual_ratio_matches(distances, nearest, backward, ratio=0.8)
     assert pairs.dtype == np.int64
-    assert pairs.tolist() == [[0, 0], [3, 3], [5, 2]]
+    assert pairs.tolist() == [[0, 0], [3, 3], [4, 2]]
     # A looser ratio lets the ambiguous a1 -> b1 through.
-    assert mutual_ratio_matches(forward, backward, ratio=0.95).tolist() == [[0, 0], [1, 1], [3, 3], [5, 2]]
+    assert mutual_ratio_matches(distances, nearest, backward, ratio=0.95).tolist() == [[0, 0], [1, 1], [3, 3], [4, 2]]
 
 
 def test_mutual_ratio_without_matches_is_an_empty_pair_array():
-    out = mutual_ratio_matches([knn(0, (0, 10), (1, 11))], [knn(0, (0, 10))], ratio=0.8)
+    out = mutual_ratio_matches(np.array([[10, 11]]), np.array([[0, 1]]), np.array([0, 0]), ratio=0.8)
     assert out.shape == (0, 2) and out.dtype == np.int64
-    assert mutual_ratio_matches([], [], 0.8).shape == (0, 2)
+    empty = np.zeros((0, 2), np.int32)
+    assert mutual_ratio_matches(empty, empty, np.zeros(0, np.int32), 0.8).shape == (0, 2)
+
+
+def test_orb_matching_agrees_with_opencv_brute_force_knn():
+    """The array matcher keeps exactly the mutual ratio-test pairs OpenCV's BFMatcher finds."""
+    rng = np.random.default_rng(3)
+    first = rng.integers(0, 256, (300, 32), dtype=np.uint8)
+    second = first[rng.permutation(300)[:250]].copy()
+    flips = rng.integers(0, 32, (250, 3))
+    for row, cols in enumerate(flips):  # a few bits of noise on each copied descriptor
+        second[row, cols] ^= np.uint8(1 << int(row % 8))
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    forward = matcher.knnMatch(first, second, k=2)
+    best_back = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(second, first, k=1)}
+    expected = sorted(
+        (f[0].queryIdx, f[0].trainIdx) for f in forward
+        if f[0].distance <= 0.8 * f[1].distance and best_back[f[0].trainIdx] == f[0].queryIdx
+    )
+    front = OrbFrontEnd()
+    feats = [FrameFeatures(np.zeros((len(d), 2), np.float32), d, np.zeros(len(d), np.float32), (640, 480))
+             for d in (first, second)]
+    got = front.match(*feats)
+    assert len(expected) > 200 and sorted(map(tuple, got.tolist())) == expected
 
 
 # ------------------------------------------------------------------------ patch descriptors

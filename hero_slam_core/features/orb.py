@@ -14,19 +14,17 @@ import torch
 from .base import DenseDescriptors, FrameFeatures, FrontEnd, to_gray_uint8
 
 
-def mutual_ratio_matches(forward: list, backward: list, ratio: float) -> np.ndarray:
-    """Keep a->b matches that pass Lowe's ratio test and whose b->a best match is a again."""
-    best_back = {m[0].queryIdx: m[0].trainIdx for m in backward if m}
-    pairs = []
-    for candidates in forward:
-        if not candidates:
-            continue
-        best = candidates[0]
-        if len(candidates) > 1 and best.distance > ratio * candidates[1].distance:
-            continue
-        if best_back.get(best.trainIdx) == best.queryIdx:
-            pairs.append((best.queryIdx, best.trainIdx))
-    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+def mutual_ratio_matches(distances: np.ndarray, nearest: np.ndarray, backward: np.ndarray, ratio: float) -> np.ndarray:
+    """(M, 2) index pairs a -> b that pass Lowe's ratio test and are mutual.
+
+    ``distances`` and ``nearest`` (Na, 2) hold each a's two nearest b's, best first;
+    ``backward`` (Nb,) each b's nearest a. A pair is kept when its best distance is at most
+    ``ratio`` times the second best and b's nearest a is a again.
+    """
+    query = np.arange(len(nearest))
+    best = nearest[:, 0].astype(np.int64)
+    keep = (distances[:, 0] <= ratio * distances[:, 1]) & (backward[best] == query)
+    return np.stack([query[keep], best[keep]], axis=1).astype(np.int64).reshape(-1, 2)
 
 
 def normalised_patch_descriptors(gray: np.ndarray, stride: int, device: torch.device) -> DenseDescriptors:
@@ -67,7 +65,6 @@ class OrbFrontEnd(FrontEnd):
         self.orb = cv2.ORB_create(
             nfeatures=max_keypoints, scaleFactor=scale_factor, nlevels=levels, fastThreshold=fast_threshold
         )
-        self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.ratio = ratio
         self.scale_factor = scale_factor
         self.dense_stride = dense_stride
@@ -91,6 +88,9 @@ class OrbFrontEnd(FrontEnd):
     def match(self, first: FrameFeatures, second: FrameFeatures) -> np.ndarray:
         if len(first) < 2 or len(second) < 2:
             return np.zeros((0, 2), dtype=np.int64)
-        forward = self.matcher.knnMatch(first.descriptors, second.descriptors, k=2)
-        backward = self.matcher.knnMatch(second.descriptors, first.descriptors, k=1)
-        return mutual_ratio_matches(forward, backward, self.ratio)
+        # Brute-force Hamming nearest neighbours as arrays (no per-match Python objects).
+        distances, nearest = cv2.batchDistance(first.descriptors, second.descriptors, cv2.CV_32S,
+                                               normType=cv2.NORM_HAMMING, K=2)
+        _, backward = cv2.batchDistance(second.descriptors, first.descriptors, cv2.CV_32S,
+                                        normType=cv2.NORM_HAMMING, K=1)
+        return mutual_ratio_matches(distances, nearest, backward[:, 0], self.ratio)
