@@ -1,12 +1,14 @@
 # Warping losses only, no field and no mapping: the live CPU tracker (target: 30 fps at
 # 640x480 on 2 cores). Levenberg-Marquardt steps on the warping residuals refine the verified
 # keypoint pose (first-order steps barely moved it); one loss evaluation then scores the frame.
+# Three steps track as well as four (semireal ATE within run-to-run spread in all seven cases
+# measured, e.g. dev-fr2desk every 5th frame 0.107 cm either way) at about 10 % less time.
 # Small tensors run faster on one thread than split across two.
 threads: 1
 tracking:
   profile: feature_metric
   iterations: 1
-  gauss_newton_iterations: 4
+  gauss_newton_iterations: 3
 features:
   max_keypoints: 600
 warping:
