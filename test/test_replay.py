@@ -168,7 +168,9 @@ def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
         Parameter("device", value="cpu"), Parameter("dataset_config", value="synthetic"),
         Parameter("config_files", value=[str(quick)]), Parameter("use_sim_time", value=True),
         Parameter("stats_period_s", value=0.0)],
-        mapper_overrides=[Parameter("mesh_period_s", value=0.2), Parameter("cloud_period_s", value=0.2),
+        # Mesh and cloud once a second: the test's one executor also delivers every replayed image,
+        # and on a slow 2-core machine 5 Hz of mesh messages left the 4x replay 2 tracked frames.
+        mapper_overrides=[Parameter("mesh_period_s", value=1.0), Parameter("cloud_period_s", value=1.0),
                           Parameter("voxel", value=0.1)],
         cli_args=["--ros-args", "-r", "color/image:=/camera/color/image_raw", "-r",
                   "depth/image:=/camera/depth/image_raw", "-r", "color/camera_info:=/camera/color/camera_info"])
