@@ -53,15 +53,6 @@ def sample_planes(planes: torch.Tensor, grid: torch.Tensor, shape: torch.Size) -
     return out[0, :, 0].reshape(planes.shape[0], *shape)
 
 
-def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of an (H, W, C) image at pixel positions (any shape) -> (..., C).
-
-    Sampling a channel-first view costs far less than copying the image channel-first.
-    """
-    h, w = image.shape[:2]
-    return sample_planes(image.permute(2, 0, 1), pixel_grid(u, v, w, h), u.shape).movedim(0, -1)
-
-
 class WarpedPatch(NamedTuple):
     """Reference patches (N, P pixels) moved into the current frame at one relative pose."""
 
@@ -283,6 +274,7 @@ class WarpingTerm(TrackingTerm):
     def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
         warped = self._project_patch(patch, rotation, translation)
         scale = patch["scale"][:, None]
+        # A channel-first view of the (H, W, 3) colour: sampling it costs far less than a copy.
         colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.u.shape).movedim(0, -1)
         rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), warped.visible)
         depth = patch_dissimilarity(
