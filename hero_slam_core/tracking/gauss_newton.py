@@ -52,10 +52,10 @@ class Linearisation:
         view); infinite when no row counts."""
         magnitude = self.residuals.abs()
         rho = torch.where(magnitude <= self.huber, 0.5 * magnitude**2, self.huber * (magnitude - 0.5 * self.huber))
-        if self.mask is None:
-            return float(rho.mean()) if len(rho) else float("inf")
-        count = float(self.mask.sum())
-        return float((rho * self.mask).sum()) / count if count else float("inf")
+        count = self.rows
+        if not count:
+            return float("inf")
+        return float((rho if self.mask is None else rho * self.mask).sum()) / count
 
     @staticmethod
     def concatenate(parts: list[Linearisation | None]) -> Linearisation | None:
