@@ -404,7 +404,8 @@ class Slam:
     def _map(self, frame: DeviceFrame, pose: torch.Tensor, is_keyframe: bool, run_mapping: bool) -> None:
         if self.keyframes is not None:
             if is_keyframe:
-                self.keyframes.add(frame, pose)
+                with self.lock:  # a viewer's cloud() or mesh() reads the keyframes under it
+                    self.keyframes.add(frame, pose)
             if run_mapping:
                 self.mapper.bundle_adjust(frame, pose)
         self._snapshot_keyframes()

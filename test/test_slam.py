@@ -2,6 +2,7 @@
 
 import json
 import logging
+import threading
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from hero_slam_core.datasets import open_dataset
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.synthetic import generate_sequence
 from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.keyframes import KeyframeDatabase
 from hero_slam_core.runner import run_sequence
 from hero_slam_core.slam import Slam
 
@@ -59,6 +61,43 @@ def test_background_mapping_matches_frame_count_and_keyframes(tiny):
     assert len(slam.keyframes) == 3  # frames 0, 5, 10
     assert np.all(np.isfinite(poses))
     assert slam.mapper.iterations_run == 20 + 2 * 2  # first-frame fit + two bundle adjustments
+
+
+class OwnedLock:
+    """A lock that knows which thread holds it (threading.Lock only knows whether one does)."""
+
+    def __init__(self):
+        self._lock, self.owner = threading.Lock(), None
+
+    def __enter__(self):
+        self._lock.acquire()
+        self.owner = threading.get_ident()
+
+    def __exit__(self, *exc):
+        self.owner = None
+        self._lock.release()
+
+
+def test_background_mapping_adds_keyframes_under_the_map_lock(tiny, monkeypatch):
+    """A viewer (the mapper node's cloud and mesh) reads the keyframes under Slam.lock while the
+    mapping thread adds them: an add outside the lock once exported a cloud from half-added rays."""
+    slam = Slam(quick_config(background=True), tiny.camera, bounds=tiny.scene_bounds)
+    slam.lock = OwnedLock()  # before the first frame hands it to the tracker and the mapper
+    locked_at_add = []
+    add = KeyframeDatabase.add
+
+    def spied_add(database, frame, pose):
+        locked_at_add.append(slam.lock.owner == threading.get_ident())
+        add(database, frame, pose)
+
+    monkeypatch.setattr(KeyframeDatabase, "add", spied_add)
+    for i in range(len(tiny)):
+        frame = tiny[i]
+        slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
+        points, colors = slam.cloud()
+        assert len(points) == len(colors)
+    slam.finish()
+    assert locked_at_add == [True] * 3  # frames 0, 5, 10
 
 
 def test_keyframe_poses_reach_the_trajectory(tiny):
