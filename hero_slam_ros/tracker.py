@@ -11,10 +11,12 @@ worker threads own the ``Slam``: a prepare thread decodes, checks and undistorts
 runs ``Slam.prepare`` (device copy, keypoints), and a track thread runs ``Slam.process`` and
 publishes, so the next frame is prepared while this one is tracked (OpenCV and torch release
 the GIL) and a callback never waits for either. The queues between them are bounded: with
-``drop_backlog`` each holds one frame, the newest replacing a waiting one (live cameras);
-without, ``max_backlog`` frames wait in order for the prepare thread, the oldest dropped with a
-warning on overflow (bag replay: slow the bag down when that warning shows), and one prepared
-frame for the track thread.
+``drop_backlog`` each holds one frame, the newest replacing a waiting one (live cameras),
+except that where tracking takes many times longer than preparing (the slam executable on a
+CPU) one frame is prepared per tracked frame, just in time (:func:`prepare_delay`); without,
+``max_backlog`` frames wait in order for the prepare thread, the oldest dropped with a warning
+on overflow (bag replay: slow the bag down when that warning shows), and one prepared frame for
+the track thread.
 
 Frames are decoded in the prepare thread, so frames dropped before it cost nothing; a reset
 (service, time jump) bumps a generation number and both threads forget everything older than
@@ -26,6 +28,7 @@ node clock (``use_sim_time`` honoured) is only used to judge whether an input is
 from __future__ import annotations
 
 import math
+import statistics
 import sys
 import time
 import traceback
@@ -77,6 +80,8 @@ from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes
 NODE_NAME = "tracker"
 TRUSTED_STATES = ("init", "ok", "weak")  # states whose pose goes to pose / transform / path
 _WATCHDOG_PERIOD_S = 0.25
+# Tracking that takes more than this many prepare times is scheduled just in time (prepare_delay).
+_LONG_TRACK_PREPARES = 4.0
 _NS = 1_000_000_000
 COUNTERS = (
     "color", "depth", "camera_info", "synced", "processed", "keyframes", "resets", "errors", "invalid",
@@ -90,6 +95,40 @@ OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=R
 PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 KEYFRAME_QOS = OUTPUT_QOS  # the mapper must not miss a keyframe: reliable, depth 10
+
+
+def prepare_delay(now: float, tracking_since: float | None, track_s: Sequence[float], prepare_s: Sequence[float],
+                  slot_full: bool) -> float | None:
+    """Seconds until the prepare thread should prepare the newest waiting frame (None: until the
+    track thread takes or finishes a frame), for the live (``drop_backlog``) regime.
+
+    Where tracking takes at most a few prepare times (feature_metric: 2-3) every frame is
+    prepared at once, a newer one replacing a prepared frame that waits: the pipeline keeps
+    latency down. Where it takes many (the slam executable on a CPU: hundreds of ms against
+    15-40), preparing every frame throws most of that work away on the cores that tracking and
+    mapping need, so one frame is prepared per tracked frame, just in time: from the current
+    frame's start + a short track time - a long prepare time. While the track thread is busy
+    with no track time measured yet (the first frame's map fit), nothing is prepared.
+    """
+    if tracking_since is None:
+        return 0.0  # the track thread is idle: it wants a frame now
+    if not track_s or not prepare_s:
+        return None
+    track_q1, track_median, _ = _quartiles(track_s)
+    _, prepare_median, prepare_q3 = _quartiles(prepare_s)
+    if track_median <= _LONG_TRACK_PREPARES * prepare_median:
+        return 0.0
+    if slot_full:
+        return None
+    return max(0.0, tracking_since + track_q1 - prepare_q3 - now)
+
+
+def _quartiles(values: Sequence[float]) -> list[float]:
+    """25th, 50th and 75th percentiles (numpy's linear interpolation), in pure Python: the
+    prepare thread asks on every new frame, and numpy's per-call overhead is GIL time the track
+    thread waits for."""
+    values = list(values)
+    return statistics.quantiles(values, n=4, method="inclusive") if len(values) > 1 else values * 3
 
 
 def tracker_specs(profile: str) -> list[Spec]:
@@ -217,6 +256,10 @@ class TrackerNode(WorkerNode):
         self._maps = None
         self._frame_index = 0
         self._prepared: deque[_Prepared] = deque()  # at most one (guarded by _cond)
+        # Recent stage durations (s) and when the track thread took its current frame (monotonic
+        # s, None while idle), for prepare_delay (guarded by _cond).
+        self._stage_s = {"prepare": deque(maxlen=32), "track": deque(maxlen=32)}
+        self._tracking_since: float | None = None
         self._slam: Slam | None = None
         self._applied_generation = 0
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
@@ -464,16 +507,28 @@ class TrackerNode(WorkerNode):
                 traceback.print_exc()
         return True
 
+    def _prepare_delay(self) -> float | None:
+        """(under _cond) Seconds until the next pending frame is prepared (None: wait to be notified)."""
+        if not self._pending:
+            return None
+        if not self.params["drop_backlog"]:
+            return 0.0  # every frame in order: _prepare waits for the free slot
+        return prepare_delay(time.monotonic(), self._tracking_since, self._stage_s["track"],
+                             self._stage_s["prepare"], bool(self._prepared))
+
     def _prepare_loop(self) -> None:
         while True:
             with self._cond:
-                while not self._stop and not self._pending:
-                    self._cond.wait(0.5)
+                while not self._stop and (delay := self._prepare_delay()) != 0.0:
+                    self._cond.wait(0.5 if delay is None else min(delay, 0.5))
                 if self._stop:
                     return
                 item = self._pending.popleft()
+            start = time.monotonic()
             if not self._guarded("preparing a frame", lambda: self._prepare(item)):
                 return
+            with self._cond:
+                self._stage_s["prepare"].append(time.monotonic() - start)
 
     def _prepare(self, item: _Input) -> None:
         if item.generation != self._generation:
@@ -505,6 +560,7 @@ class TrackerNode(WorkerNode):
                     return
                 generation = self._generation
                 item = None if self._applied_generation != generation else self._prepared.popleft()
+                start = self._tracking_since = time.monotonic()
                 self._cond.notify_all()  # the prepare thread may wait for the free slot
             if item is None:
                 step = lambda: self._apply_reset(generation)  # noqa: E731
@@ -512,6 +568,11 @@ class TrackerNode(WorkerNode):
                 step = lambda: self._track(item)  # noqa: E731
             if not self._guarded("tracking", step):
                 return
+            with self._cond:
+                self._tracking_since = None
+                if item is not None:
+                    self._stage_s["track"].append(time.monotonic() - start)
+                self._cond.notify_all()  # idle: the prepare thread may be waiting for this
 
     def _apply_reset(self, generation: int) -> None:
         self._applied_generation = generation

@@ -36,7 +36,7 @@ from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
 from hero_slam_ros.parameters import ParameterError
-from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode
+from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, prepare_delay
 
 pytestmark = pytest.mark.usefixtures("ros_domain")  # env set before any rclpy.init
 
@@ -258,8 +258,8 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
         graph.publish(room[k], t + k * PERIOD_NS)
     node = graph.tracker
     graph.spin_until(lambda: node.counters["synced"] == 6, "six synchronised frames")
-    if drop_backlog:  # settled: frames 1-4 replaced, 5 prepared
-        graph.spin_until(lambda: node.counters["dropped_busy"] == 4, "the newest frame prepared")
+    if drop_backlog:  # settled: frames 1-4 replaced, 5 waiting (no track time known yet: none prepared)
+        graph.spin_until(lambda: node.counters["dropped_busy"] == 4, "the newest frame waiting")
     else:  # settled: frames 1-5 are one prepared, one held by the prepare thread, waiting or dropped
         graph.spin_until(lambda: len(node._prepared) == 1 and len(node._pending) + node.counters["dropped_busy"] == 3,
                          "the queues full")
@@ -275,6 +275,22 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     else:
         assert kept == sorted(kept) and kept[0] == 0 and kept[-2:] == [4, 5], kept  # the oldest were dropped
         assert 1 <= dropped <= 2 and len(kept) + dropped == 6 and node.warnings["backlog"] == dropped
+
+
+def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_long():
+    now = 100.0
+    assert prepare_delay(now, None, [], [], slot_full=False) == 0.0  # the track thread is idle
+    assert prepare_delay(now, now - 1.0, [], [], slot_full=False) is None  # first frame: unknown length
+    short, long, prep = [0.045] * 8, [0.2] * 8, [0.02] * 8
+    # feature_metric-like (2-3 prepare times): every frame at once, a newer one replacing a prepared one
+    assert prepare_delay(now, now - 0.01, short, prep, slot_full=True) == 0.0
+    # slam-like (10 prepare times): from start + short track - long prepare, one per tracked frame
+    assert prepare_delay(now, now - 0.05, long, prep, slot_full=False) == pytest.approx(0.2 - 0.02 - 0.05)
+    assert prepare_delay(now, now - 0.5, long, prep, slot_full=False) == 0.0  # overdue
+    assert prepare_delay(now, now - 0.5, long, prep, slot_full=True) is None  # already prepared
+    spread = [0.1, 0.2, 0.3, 0.4]  # the 25th percentile of track times, the 75th of prepare times
+    assert prepare_delay(now, now, spread, [0.01, 0.02, 0.03, 0.05], slot_full=False) == pytest.approx(0.175 - 0.035)
+    assert prepare_delay(now, now, [0.3], [0.02], slot_full=False) == pytest.approx(0.28)  # one of each so far
 
 
 class FailingSlam(Slam):
