@@ -7,6 +7,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -20,6 +21,12 @@ from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
 
+# The GIL switch interval of the slam executable (Python's default: 5 ms). Its track thread runs
+# thousands of short torch calls per frame, each giving the GIL up and waiting to get it back
+# from the executor thread (three inputs at 30 Hz) or the mapping thread, for up to the
+# interval: at 0.2 ms it tracked 17-25 % more frames (bench in the issue notes). The tracker
+# alone (a few hundred calls per frame) lost 4-5 % of its rate with it, so it keeps the default.
+GIL_SWITCH_INTERVAL_S = 0.0002
 WARNING_PERIOD_S = 5.0  # a repeated warning of one kind is logged at most this often (all are counted)
 
 
@@ -186,9 +193,9 @@ def use_large_image_transport() -> None:
 
 
 def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
-              until: Callable[[], bool] | None = None) -> int:
+              until: Callable[[], bool] | None = None, switch_interval_s: float | None = None) -> int:
     """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
-    parameter or config.
+    parameter or config. ``switch_interval_s``: the process's GIL switch interval, when given.
 
     All nodes share one single-threaded executor: their callbacks only queue work for the
     nodes' own worker threads, so they never wait for each other's heavy work. rclpy's
@@ -202,6 +209,8 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     escalation) keeps rclpy's handler, which shuts the context down first.
     """
     use_large_image_transport()
+    if switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGTERM)
     nodes: Sequence[Node] = ()
     status = 0

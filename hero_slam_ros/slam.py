@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 
 from .mapper import MAP_OUTPUT_SPECS, MapperNode
-from .runtime import run_nodes
+from .runtime import GIL_SWITCH_INTERVAL_S, run_nodes
 from .tracker import TrackerNode, tracker_specs
 
 NODE_NAME = "slam"
@@ -63,7 +63,7 @@ class SlamNodes:
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run hero_slam_ros slam`` / ``hero-slam-slam`` / ``python -m hero_slam_ros.slam``."""
-    return run_nodes(lambda: SlamNodes().nodes, NODE_NAME, args)
+    return run_nodes(lambda: SlamNodes().nodes, NODE_NAME, args, switch_interval_s=GIL_SWITCH_INTERVAL_S)
 
 
 if __name__ == "__main__":
