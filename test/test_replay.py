@@ -6,6 +6,7 @@ a domain of their own, spun by one executor.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import defaultdict
 
@@ -30,21 +31,23 @@ from hero_slam_core.evaluation.trajectory import ate
 from hero_slam_core.io.message_fields import pose_matrix
 from hero_slam_ros import conversions as conv
 from hero_slam_ros.replay import ReplayNode
+from hero_slam_ros.runtime import GIL_SWITCH_INTERVAL_S
 from hero_slam_ros.slam import SlamNodes
 
 pytestmark = pytest.mark.usefixtures("ros_domain")
 
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
 RELIABLE = QoSProfile(depth=50)
-FRAMES = 360
+FRAMES = 600
 LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
-    """12 s at 30 Hz (3 s at 4x: after the first frame's fit, enough for several tracked frames on
-    a 2-core CPU); the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker,
-    a few frames per second here, still sees overlapping frames at 1x."""
+    """20 s at 30 Hz (5 s at 4x: the first frame's map fit takes 1-2.5 s on a 2-core CPU that also
+    carries the 4x replay's ~500 messages a second, which left a 12 s bag 1 or 2 tracked frames
+    after it); the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker, a
+    few frames per second here, still sees overlapping frames at 1x."""
     root = generate_sequence(tmp_path_factory.mktemp("replay") / "room", n_frames=FRAMES, width=320, height=240, seed=0,
                              pace=0.1)
     return SyntheticSequence(root)
@@ -157,8 +160,18 @@ def trajectory(messages) -> tuple[np.ndarray, np.ndarray]:
     return stamps, np.stack([conv.pose_matrix(m.pose) for m in messages])
 
 
+@pytest.fixture
+def executable_interpreter():
+    """The GIL switch interval the slam executable runs with (its main sets it)."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    yield
+    sys.setswitchinterval(before)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("rate", [1.0, 4.0])
+@pytest.mark.usefixtures("executable_interpreter")
 def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
     quick = tmp_path / "quick.yaml"  # a small mapping budget; bounds estimated (odom is not the room's frame)
     quick.write_text(yaml.safe_dump({"mapping": {"first_frame_iterations": 10, "iterations": 2, "n_rays": 256},
