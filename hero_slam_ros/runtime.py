@@ -21,12 +21,6 @@ from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
 
-# The GIL switch interval of the slam executable (Python's default: 5 ms). Its track thread runs
-# thousands of short torch calls per frame, each giving the GIL up and waiting to get it back
-# from the executor thread (three inputs at 30 Hz) or the mapping thread, for up to the
-# interval: at 0.2 ms it tracked 17-25 % more frames (bench in the issue notes). The tracker
-# alone (a few hundred calls per frame) lost 4-5 % of its rate with it, so it keeps the default.
-GIL_SWITCH_INTERVAL_S = 0.0002
 WARNING_PERIOD_S = 5.0  # a repeated warning of one kind is logged at most this often (all are counted)
 
 

@@ -21,11 +21,17 @@ from __future__ import annotations
 import sys
 
 from .mapper import MAP_OUTPUT_SPECS, MapperNode
-from .runtime import GIL_SWITCH_INTERVAL_S, run_nodes
+from .runtime import run_nodes
 from .tracker import TrackerNode, tracker_specs
 
 NODE_NAME = "slam"
 DEFAULT_PROFILE = "hybrid"
+# The process's GIL switch interval (Python's default: 5 ms). The track thread runs thousands of
+# short torch calls per frame, each giving the GIL up and waiting to get it back from the
+# executor thread (three inputs at 30 Hz) or the mapping thread, for up to the interval: at
+# 0.2 ms this executable tracked 17-25 % more frames (bench in the issue notes). The tracker
+# alone (a few hundred calls per frame) lost 4-5 % of its rate with it, so it keeps the default.
+GIL_SWITCH_INTERVAL_S = 0.0002
 TRACKER_PARAMETERS = tuple(spec.name for spec in tracker_specs(DEFAULT_PROFILE))
 MAPPER_PARAMETERS = tuple(spec.name for spec in MAP_OUTPUT_SPECS)
 

@@ -31,8 +31,7 @@ from hero_slam_core.evaluation.trajectory import ate
 from hero_slam_core.io.message_fields import pose_matrix
 from hero_slam_ros import conversions as conv
 from hero_slam_ros.replay import ReplayNode
-from hero_slam_ros.runtime import GIL_SWITCH_INTERVAL_S
-from hero_slam_ros.slam import SlamNodes
+from hero_slam_ros.slam import GIL_SWITCH_INTERVAL_S, SlamNodes
 
 pytestmark = pytest.mark.usefixtures("ros_domain")
 
@@ -44,7 +43,7 @@ LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durabilit
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
-    """20 s at 30 Hz (5 s at 4x: the first frame's map fit takes 1-2.5 s on a 2-core CPU that also
+    """20 s at 30 Hz (5 s at 4x: the first frame's map fit took 2-3 s on a 2-core CPU that also
     carries the 4x replay's ~500 messages a second, which left a 12 s bag 1 or 2 tracked frames
     after it); the camera at a tenth of walking pace (~4 cm/s), so that the hybrid tracker, a
     few frames per second here, still sees overlapping frames at 1x."""
