@@ -141,9 +141,16 @@ def pose_stamped(pose: np.ndarray, stamp: Time, frame_id: str) -> PoseStamped:
 
 def transform_stamped(pose: np.ndarray, stamp: Time, parent: str, child: str) -> TransformStamped:
     """``child``-to-``parent`` 4x4 pose -> TransformStamped, tf's convention (the child's pose in the parent)."""
-    (x, y, z), (qx, qy, qz, qw) = _translation_quaternion(pose)
-    transform = Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw))
-    return TransformStamped(header=header(stamp, parent), child_frame_id=child, transform=transform)
+    return transform_from_pose(pose_stamped(pose, stamp, parent), child)
+
+
+def transform_from_pose(pose: PoseStamped, child: str) -> TransformStamped:
+    """The TransformStamped of ``child`` at a PoseStamped (its pose in the pose's frame), without
+    converting the rotation again: the tracker publishes both for every frame."""
+    p, q = pose.pose.position, pose.pose.orientation
+    transform = Transform(translation=Vector3(x=p.x, y=p.y, z=p.z), rotation=Quaternion(x=q.x, y=q.y, z=q.z, w=q.w))
+    return TransformStamped(header=header(pose.header.stamp, pose.header.frame_id), child_frame_id=child,
+                            transform=transform)
 
 
 def odometry(
@@ -154,17 +161,19 @@ def odometry(
     state: str = "ok",
     twist_from: tuple[np.ndarray, float] | None = None,
     variances: Mapping[str, float] = TRACKING_VARIANCE,
+    pose_msg: Pose | None = None,
 ) -> Odometry:
     """nav_msgs/Odometry with a covariance from the tracking ``state`` (lost: huge).
 
     ``twist_from = (previous_pose, previous_stamp_seconds)`` gives the twist, in the child frame
     as nav_msgs requires: the constant body velocity log(prev^-1 @ pose) / dt. Without it the
-    twist is zero with the "lost" variance, i.e. unknown.
+    twist is zero with the "lost" variance, i.e. unknown. ``pose_msg``: ``pose`` as a Pose
+    message already (the rotation is then not converted again).
     """
     if state not in variances:
         raise ValueError(f"unknown tracking state '{state}'; known: {', '.join(variances)}")
     msg = Odometry(header=header(stamp, odom_frame), child_frame_id=child_frame)
-    msg.pose.pose = _pose(pose)
+    msg.pose.pose = pose_msg if pose_msg is not None else _pose(pose)
     msg.pose.covariance = np.diag(np.full(6, variances[state])).ravel()
     twist_variance = variances["lost"]
     if twist_from is not None:

@@ -65,7 +65,7 @@ from .conversions import (
     rgb_image,
     stamp_to_ns,
     stamp_to_seconds,
-    transform_stamped,
+    transform_from_pose,
 )
 from .parameters import (
     QOS_CHOICES,
@@ -675,20 +675,20 @@ class TrackerNode(WorkerNode):
                        f"odometry covariance is {TRACKING_VARIANCE['lost']:g} until it recovers")
         elif state == "skipped":
             self._warn("skipped", f"frame at t={seconds:.6f} not tracked: {result.message}")
+        pose = pose_stamped(result.pose, stamp, odom)  # one rotation conversion for every output
         if self._odometry_pub is not None:
             twist_from = self._previous if state != "skipped" else None
             try:
-                msg = odometry(result.pose, stamp, odom, child, state, twist_from)
+                msg = odometry(result.pose, stamp, odom, child, state, twist_from, pose_msg=pose.pose)
             except ValueError:  # no positive time step since the previous pose
-                msg = odometry(result.pose, stamp, odom, child, state)
+                msg = odometry(result.pose, stamp, odom, child, state, pose_msg=pose.pose)
             self._odometry_pub.publish(msg)
         if state in TRUSTED_STATES:
             self._previous = (result.pose, seconds)
-            pose = pose_stamped(result.pose, stamp, odom)
             if self._pose_pub is not None:
                 self._pose_pub.publish(pose)
             if self._transform_pub is not None:
-                self._transform_pub.publish(transform_stamped(result.pose, stamp, odom, child))
+                self._transform_pub.publish(transform_from_pose(pose, child))
             if self._path_pub is not None:
                 append_path(self._path, pose, self.params["path_length"])
                 if self._path_pub.get_subscription_count():

@@ -176,6 +176,10 @@ def test_pose_and_transform_carry_translation_xyzw_quaternion_and_frames():
     assert (tf.header.frame_id, tf.child_frame_id) == ("odom", "camera_link")
     t, r = tf.transform.translation, tf.transform.rotation
     assert (t.x, t.y, t.z) == (1, 2, 3) and (r.z, r.w) == (q.z, q.w)
+    # The tracker converts the rotation once per frame and hands the Pose to the other outputs.
+    assert conv.transform_from_pose(pose, "camera_link").header.frame_id == "map"
+    shared = conv.odometry(YAW_90, STAMP, "odom", "camera_link", pose_msg=pose.pose)
+    assert shared.pose.pose == conv.odometry(YAW_90, STAMP, "odom", "camera_link").pose.pose == pose.pose
 
 
 def test_odometry_twist_is_in_the_child_frame():
