@@ -36,7 +36,11 @@ from hero_slam_core.mapping.mapper import Mapper
 from hero_slam_core.tracking.gauss_newton import Linearisation, refine_pose
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker
-from hero_slam_core.tracking.warping import WarpingTerm, _steepest_in_cells
+from hero_slam_core.tracking.warping import (
+    WarpingTerm,
+    _steepest_in_cells,
+    textured_depth_slope,
+)
 
 # About 4.7 cm and 2.1 degrees: ~20 px of image motion at TUM resolution.
 PERTURB_ROT = torch.tensor([0.02, -0.03, 0.01])
@@ -317,7 +321,7 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
     depth[10, 19] = depth[10, 21] = 0.0  # no depth beside the first dot's left and right
     camera = PinholeCamera(50.0, 50.0, 32.0, 24.0, w, h)
     frame = DeviceFrame.from_frame(Frame(0, 0.0, color, depth, camera), torch.device("cpu"))
-    u, v = _steepest_in_cells(frame, 12, margin=4)
+    u, v = _steepest_in_cells(textured_depth_slope(frame, 4), 12, margin=4)
     cell = int(((h - 8) * (w - 8) / 12) ** 0.5)
     assert len(u) == ((h - 8) // cell) * ((w - 8) // cell)
     picked = set(zip(u.tolist(), v.tolist()))
@@ -326,6 +330,22 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
     assert {(20, 9), (20, 11)} & picked  # so its vertical neighbours are chosen
     slopes = frame.intensity_with_gradients[1:, v, u].norm(dim=0)
     assert bool((depth[v.numpy(), u.numpy()] > 0).all()) and float(slopes.max()) == pytest.approx(0.25)
+
+
+def test_a_term_reused_for_a_new_reference_takes_that_references_patches():
+    """The slope map behind the grid centres is kept per reference: after tracking against one
+    pair's reference, a term prepared against another reference chooses exactly the patches a
+    fresh term does (not the first reference's centres)."""
+    cfg = WarpingConfig(losses=["rgb", "depth"], n_patches=64, gn_patches=64)
+    reused = WarpingTerm(cfg)
+    for pair_id in ("tum_case_1", "tum_case_2"):
+        frame, context, _ = warping_context(pair_id)
+        context.correspondences = None  # grid centres only: the slope map decides them all
+        assert reused.prepare(frame, context)
+        fresh = WarpingTerm(cfg)
+        assert fresh.prepare(frame, context)
+        for mine, theirs in zip(reused._patches + reused._gn_patches, fresh._patches + fresh._gn_patches):
+            assert torch.equal(mine["measured_points"], theirs["measured_points"])
 
 
 def test_refinement_solves_its_own_denser_patch_set():

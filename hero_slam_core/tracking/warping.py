@@ -88,18 +88,25 @@ def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: in
     return normal, valid
 
 
-def _steepest_in_cells(frame: DeviceFrame, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """About ``count`` pixels (u, v): in each cell of a square grid over the image less
-    ``margin``, the one with the largest grey-level slope among pixels with depth."""
+def textured_depth_slope(frame: DeviceFrame, margin: int) -> torch.Tensor:
+    """Squared grey-level slope of the image less ``margin``, -1 where depth is missing: what
+    patch centres are chosen by. It depends on the reference frame alone, and frame-to-keyframe
+    tracking keeps one reference for many frames, so it is computed once per reference (it was
+    1.6 of a feature_metric frame's 2.7 ms of centre choice)."""
     h, w = frame.depth.shape
-    cell = max(1, int(((h - 2 * margin) * (w - 2 * margin) / max(count, 1)) ** 0.5))
-    rows, cols = (h - 2 * margin) // cell, (w - 2 * margin) // cell
-    samples = frame.intensity_with_gradients[:, margin : margin + rows * cell, margin : margin + cols * cell]
+    samples = frame.intensity_with_gradients[:, margin : h - margin, margin : w - margin]
     slope = samples[1] ** 2 + samples[2] ** 2
-    depth = frame.depth[margin : margin + rows * cell, margin : margin + cols * cell]
-    slope = torch.where(depth > 0, slope, torch.full_like(slope, -1.0))
-    cells = slope.reshape(rows, cell, cols, cell).permute(0, 2, 1, 3).reshape(rows, cols, cell * cell)
-    best = cells.argmax(-1)
+    return torch.where(frame.depth[margin : h - margin, margin : w - margin] > 0, slope, torch.full_like(slope, -1.0))
+
+
+def _steepest_in_cells(slope: torch.Tensor, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """About ``count`` pixels (u, v) of the full image: in each cell of a square grid over a
+    :func:`textured_depth_slope` map, the one with the largest slope among pixels with depth."""
+    h, w = slope.shape
+    cell = max(1, int((h * w / max(count, 1)) ** 0.5))
+    rows, cols = h // cell, w // cell
+    cells = slope[: rows * cell, : cols * cell].reshape(rows, cell, cols, cell).permute(0, 2, 1, 3)
+    best = cells.reshape(rows, cols, cell * cell).argmax(-1)
     row = torch.arange(rows, device=best.device)[:, None] * cell + best // cell + margin
     col = torch.arange(cols, device=best.device)[None, :] * cell + best % cell + margin
     return col.reshape(-1), row.reshape(-1)
@@ -114,6 +121,7 @@ class WarpingTerm(TrackingTerm):
         self.cfg = cfg
         self.enabled = set(cfg.losses)
         self._ready = False
+        self._slope: tuple[DeviceFrame, int, torch.Tensor] | None = None  # of the last reference
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -166,7 +174,9 @@ class WarpingTerm(TrackingTerm):
             vs.append(px[:, 1])
         n_more = max(0, count - sum(len(u) for u in us))
         if n_more:
-            u, v = _steepest_in_cells(ref, n_more, margin)
+            if self._slope is None or self._slope[0] is not ref or self._slope[1] != margin:
+                self._slope = (ref, margin, textured_depth_slope(ref, margin))
+            u, v = _steepest_in_cells(self._slope[2], n_more, margin)
             us.append(u)
             vs.append(v)
         u, v = torch.cat(us)[:count], torch.cat(vs)[:count]
