@@ -333,7 +333,7 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
 
 
 def test_a_term_reused_for_a_new_reference_takes_that_references_patches():
-    """The slope map behind the grid centres is kept per reference: after tracking against one
+    """The slope maps behind the grid centres are kept per reference: after tracking against one
     pair's reference, a term prepared against another reference chooses exactly the patches a
     fresh term does (not the first reference's centres)."""
     cfg = WarpingConfig(losses=["rgb", "depth"], n_patches=64, gn_patches=64)

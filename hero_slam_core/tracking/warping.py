@@ -121,7 +121,8 @@ class WarpingTerm(TrackingTerm):
         self.cfg = cfg
         self.enabled = set(cfg.losses)
         self._ready = False
-        self._slope: tuple[DeviceFrame, int, torch.Tensor] | None = None  # of the last reference
+        self._slope_frame: DeviceFrame | None = None  # the reference whose slope maps are kept
+        self._slopes: dict[int, torch.Tensor] = {}  # by margin (the patch sets' sizes differ)
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -174,9 +175,11 @@ class WarpingTerm(TrackingTerm):
             vs.append(px[:, 1])
         n_more = max(0, count - sum(len(u) for u in us))
         if n_more:
-            if self._slope is None or self._slope[0] is not ref or self._slope[1] != margin:
-                self._slope = (ref, margin, textured_depth_slope(ref, margin))
-            u, v = _steepest_in_cells(self._slope[2], n_more, margin)
+            if self._slope_frame is not ref:
+                self._slope_frame, self._slopes = ref, {}
+            if margin not in self._slopes:
+                self._slopes[margin] = textured_depth_slope(ref, margin)
+            u, v = _steepest_in_cells(self._slopes[margin], n_more, margin)
             us.append(u)
             vs.append(v)
         u, v = torch.cat(us)[:count], torch.cat(vs)[:count]
