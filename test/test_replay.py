@@ -36,8 +36,11 @@ from hero_slam_ros.slam import GIL_SWITCH_INTERVAL_S, SlamNodes
 pytestmark = pytest.mark.usefixtures("ros_domain")
 
 BEST_EFFORT = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
-RELIABLE = QoSProfile(depth=50)
 FRAMES = 600
+# The recorder keeps a whole bag's worth per topic, as a bag recorder does: at 4x the ground
+# truth arrives at 120 Hz into one executor that also delivers every image and runs the
+# mapper's timers, and a 50-deep reader history once lost one of the 600 (CI-like fresh clone).
+RELIABLE = QoSProfile(depth=FRAMES)
 LATCHED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
