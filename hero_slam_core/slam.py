@@ -40,7 +40,12 @@ from .tracking.correspondence import (
     Relocaliser,
 )
 from .tracking.terms import RenderingTerm, TrackingContext, TrackingTerm
-from .tracking.tracker import Tracker, TrackingResult, constant_velocity_guess
+from .tracking.tracker import (
+    Tracker,
+    TrackingResult,
+    constant_velocity_guess,
+    motion_ratio,
+)
 from .tracking.warping import WarpingTerm
 
 log = logging.getLogger(__name__)
@@ -161,6 +166,7 @@ class Slam:
             self._tracked_keyframe_poses: dict[int, np.ndarray] = {}  # as tracked
             self._last_pose: torch.Tensor | None = None
             self._before_last_pose: torch.Tensor | None = None
+            self._last_stamps: tuple[float | None, float | None] = (None, None)  # of those two poses
             self._since_keyframe = 0
             self._since_map = 0
             self._last_keyframe_id: int | None = None
@@ -253,7 +259,7 @@ class Slam:
             self._initialise(device_frame, frame, pose)
             init_ms = 1000 * (time.perf_counter() - start)
             self._record(frame.index, frame.timestamp, pose, keyframe=True)
-            self._remember(pose)
+            self._remember(pose, frame.timestamp)
             if features is not None:
                 self._keep_reference(device_frame, frame, features, pose, keyframe=True, tracked_against=None)
             return FrameResult(frame.index, frame.timestamp, start_pose, "init", is_keyframe=True, quality=1.0,
@@ -274,7 +280,7 @@ class Slam:
         self._record(frame.index, frame.timestamp, result.pose, keyframe=is_keyframe)
         # The motion model always continues from the newest estimate (a stale seed would make
         # one bad frame unrecoverable); a lost frame only stays out of the map.
-        self._remember(result.pose)
+        self._remember(result.pose, frame.timestamp)
         if result.state == "lost":
             self._before_last_pose = None  # no velocity from a lost frame: it would compound the error
         elif features is not None:
@@ -313,7 +319,8 @@ class Slam:
         # motion-model guesses compete with it (the tracker starts from the lowest-loss one).
         if not candidates or association.correspondences.n_inliers < self.cfg.tracking.weak_inliers:
             if self.cfg.tracking.constant_velocity and self._before_last_pose is not None:
-                candidates.append(constant_velocity_guess(self._last_pose, self._before_last_pose))
+                ratio = motion_ratio(frame.timestamp, *self._last_stamps)
+                candidates.append(constant_velocity_guess(self._last_pose, self._before_last_pose, ratio))
             candidates.append(self._last_pose.clone())
         result = self.tracker.track(frame, candidates, self._context(association, features))
         against = association.view.frame_id if association is not None else None
@@ -381,9 +388,10 @@ class Slam:
                 return
         self._reference, self._reference_support, self._supported = view, None, None
 
-    def _remember(self, pose: torch.Tensor) -> None:
-        """The motion model's last two poses."""
+    def _remember(self, pose: torch.Tensor, timestamp: float) -> None:
+        """The motion model's last two poses and their stamps."""
         self._before_last_pose, self._last_pose = self._last_pose, pose.detach()
+        self._last_stamps = (timestamp, self._last_stamps[0])
 
     def _record(self, frame_id: int, timestamp: float, pose: torch.Tensor, keyframe: bool) -> None:
         """Store the pose relative to its keyframe (itself when it becomes one)."""

@@ -12,11 +12,17 @@ from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
     PinholeCamera,
     pose_from_params,
+    se3_exp,
     update_pose,
 )
 from hero_slam_core.tracking.quality import TrackingQuality
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
-from hero_slam_core.tracking.tracker import Tracker, constant_velocity_guess
+from hero_slam_core.tracking.tracker import (
+    MAX_MOTION_EXTRAPOLATION,
+    Tracker,
+    constant_velocity_guess,
+    motion_ratio,
+)
 
 CAM = PinholeCamera(120.0, 120.0, 40.0, 30.0, 80, 60)
 TRUE_POSE = pose_from_params(torch.tensor([0.05, 0.3, -0.02, 0.2, -0.1, 0.3]))
@@ -75,6 +81,24 @@ def test_constant_velocity_repeats_last_motion():
     expected = b @ torch.linalg.inv(a) @ b
     assert torch.allclose(c, expected)
     assert torch.allclose(constant_velocity_guess(b, None), b)
+
+
+def test_constant_velocity_scales_the_last_motion_to_the_time_elapsed():
+    """A live tracker that dropped frames: poses at t = 0 and 1 on a constant-twist path, the
+    next frame at t = 6 (four dropped). The guess lands on the path at t = 6, where repeating
+    the last motion once would stop at t = 2."""
+    start = pose_from_params(torch.tensor([0.1, -0.2, 0.05, 0.3, 0.1, -0.2]))
+    twist = torch.tensor([0.02, -0.03, 0.01, 0.05, 0.02, -0.01])
+    at = lambda t: start @ se3_exp(t * twist)  # noqa: E731
+    ratio = motion_ratio(6.0, 1.0, 0.0)
+    assert ratio == 5.0
+    assert torch.allclose(constant_velocity_guess(at(1.0), at(0.0), ratio), at(6.0), atol=1e-5)
+    assert not torch.allclose(constant_velocity_guess(at(1.0), at(0.0)), at(6.0), atol=1e-2)
+    assert torch.allclose(constant_velocity_guess(at(1.0), at(0.0), 1.0), at(2.0), atol=1e-5)
+    # Unusable stamps fall back to one step; a long pause is capped.
+    assert motion_ratio(6.0, None, 0.0) == motion_ratio(6.0, 1.0, 1.0) == motion_ratio(1.0, 1.0, 0.0) == 1.0
+    assert motion_ratio(0.5, 1.0, 0.0) == 1.0  # out of order
+    assert motion_ratio(1000.0, 1.0, 0.0) == MAX_MOTION_EXTRAPOLATION
 
 
 def test_quality_states_from_loss_ratio():

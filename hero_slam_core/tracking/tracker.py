@@ -9,7 +9,7 @@ import torch
 
 from ..config import TrackingConfig
 from ..frames import DeviceFrame
-from ..geometry import invert_pose, orthonormalise, update_pose
+from ..geometry import invert_pose, orthonormalise, se3_exp, se3_log, update_pose
 from .gauss_newton import Linearisation, refine_pose
 from .quality import TrackingQuality
 from .terms import TrackingContext, TrackingTerm
@@ -28,11 +28,30 @@ class TrackingResult:
     inliers: int | None = None  # verified keypoint matches, None without a feature front-end
 
 
-def constant_velocity_guess(previous: torch.Tensor, before_previous: torch.Tensor | None) -> torch.Tensor:
-    """T_t = T_{t-1} T_{t-2}^-1 T_{t-1}: repeat the last motion (or stand still at the start)."""
+MAX_MOTION_EXTRAPOLATION = 10.0  # at most this many times the last motion
+
+
+def motion_ratio(timestamp: float, previous: float | None, before_previous: float | None) -> float:
+    """Time since the last frame over the time between the last two: a live tracker that drops
+    frames while busy sees irregular gaps (track 0, 1, then 6), and repeating one frame's motion
+    across five frames' time starts the optimisation four frames short. 1 without usable stamps
+    (missing, equal or out of order); at most ``MAX_MOTION_EXTRAPOLATION``."""
+    if previous is None or before_previous is None or not previous > before_previous or not timestamp > previous:
+        return 1.0
+    return min((timestamp - previous) / (previous - before_previous), MAX_MOTION_EXTRAPOLATION)
+
+
+def constant_velocity_guess(
+    previous: torch.Tensor, before_previous: torch.Tensor | None, ratio: float = 1.0
+) -> torch.Tensor:
+    """T_t = T_{t-1} (T_{t-2}^-1 T_{t-1})^ratio: repeat the last motion, scaled to the time
+    elapsed (``motion_ratio``), or stand still at the start."""
     if before_previous is None:
         return previous.clone()
-    return orthonormalise(previous @ invert_pose(before_previous) @ previous)
+    if ratio == 1.0:
+        return orthonormalise(previous @ invert_pose(before_previous) @ previous)
+    step = se3_exp(ratio * se3_log(invert_pose(before_previous) @ previous))
+    return orthonormalise(previous @ step)
 
 
 class Tracker:
