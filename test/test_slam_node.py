@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
+import torch
 import trimesh
 import yaml
 from geometry_msgs.msg import TransformStamped
@@ -26,7 +29,11 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.features.learned import SuperPointLightGlue
+from hero_slam_core.features.lightglue import LightGlue
+from hero_slam_core.features.superpoint import SuperPoint
 from hero_slam_core.io import read_mesh, read_tum_trajectory
+from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
 from hero_slam_ros.mapper import LATCHED_QOS, MAP_OUTPUT_SPECS
 from hero_slam_ros.parameters import ParameterError
@@ -191,6 +198,74 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
     assert (save_dir / "mesh.ply").exists()
     problems = {**tracker.last_warnings, **mapper.last_warnings}
     assert set(problems) <= {"no_sync"}, problems
+
+
+@pytest.mark.slow
+def test_live_slam_node_with_the_learned_front_end(graphs, room, quick_yaml, tmp_path, monkeypatch):
+    """The learned front-end in a live (drop_backlog) slam node: SuperPoint detects the next
+    frame in the prepare thread while the track thread tracks the current one (LightGlue's
+    matching included). The weights are random (made here), so matches rarely verify and the
+    field's rendering losses carry the poses."""
+    torch.manual_seed(0)
+    superpoint, lightglue = tmp_path / "superpoint_v1.pth", tmp_path / "superpoint_lightglue.pth"
+    torch.save(SuperPoint().state_dict(), superpoint)
+    glue = LightGlue().state_dict()  # layers that only nudge the descriptors, a head that compares them
+    for key in glue:
+        if ".ffn.3." in key:
+            glue[key] *= 0.01
+    glue["log_assignment.8.final_proj.weight"] = torch.eye(256) * 16.0
+    glue["log_assignment.8.final_proj.bias"] = torch.zeros(256)
+    glue["log_assignment.8.matchability.weight"] = torch.zeros(1, 256)
+    glue["log_assignment.8.matchability.bias"] = torch.full((1,), 6.0)
+    torch.save(glue, lightglue)
+    learned = tmp_path / "learned.yaml"
+    learned.write_text(yaml.safe_dump({"features": {
+        "front_end": "superpoint_lightglue", "superpoint_weights": str(superpoint),
+        "lightglue_weights": str(lightglue), "max_keypoints": 128}}))
+    calls = defaultdict(list)  # what -> [(thread name, start, end)]
+
+    def timed(what, method):
+        def run(*args, **kwargs):
+            start = time.monotonic()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                calls[what].append((threading.current_thread().name, start, time.monotonic()))
+        return run
+
+    monkeypatch.setattr(SuperPointLightGlue, "detect", timed("detect", SuperPointLightGlue.detect))
+    monkeypatch.setattr(SuperPointLightGlue, "match", timed("match", SuperPointLightGlue.match))
+    monkeypatch.setattr(Slam, "process", timed("process", Slam.process))
+    graph = graphs(tracker={"drop_backlog": True, "config_files": [quick_yaml, str(learned)]})
+    tracker = graph.slam.tracker
+    graph.wait_matched()
+    t0 = start_ns()
+    frames = [room[i] for i in range(N_FRAMES)]
+    got = graph.received
+    graph.publish(frames[0], t0)
+    graph.publish(frames[1], t0 + PERIOD_NS)  # the first set is complete once the next colour image is in
+    graph.spin_until(lambda: got["odometry"], "the first frame tracked", timeout=120)
+    for k in range(2, N_FRAMES):  # a camera faster than the tracker: frames arrive while it tracks
+        graph.publish(frames[k], t0 + k * PERIOD_NS)
+        graph.spin_for(0.15)
+    graph.publish(frames[-1], t0 + N_FRAMES * PERIOD_NS)
+    counters = tracker.counters
+    graph.spin_until(lambda: counters["processed"] + counters["dropped_busy"] == counters["synced"]
+                     and len(got["odometry"]) == counters["processed"], "the tracker to catch up", timeout=300)
+    assert counters["errors"] == 0 and counters["state_lost"] == 0, dict(counters)
+    assert isinstance(tracker.slam.association.front_end, SuperPointLightGlue)
+    assert len(got["odometry"]) >= 3
+    first = np.linalg.inv(frames[0].gt_pose)
+    for msg in got["odometry"]:
+        index = round((conv.stamp_to_ns(msg.header.stamp) - t0) / PERIOD_NS)
+        truth = first @ frames[min(index, N_FRAMES - 1)].gt_pose
+        assert np.linalg.norm(odometry_pose(msg)[:3, 3] - truth[:3, 3]) < 0.02, index
+    assert {name for name, _, _ in calls["detect"]} == {"hero-slam-prepare"}
+    assert {name for name, _, _ in calls["match"]} == {"hero-slam-tracker"}
+    assert {name for name, _, _ in calls["process"]} == {"hero-slam-tracker"}
+    overlapping = [(d0, d1) for _, d0, d1 in calls["detect"] for _, p0, p1 in calls["process"] if d0 < p1 and p0 < d1]
+    assert overlapping, (calls["detect"], calls["process"])  # detection ran while a frame was tracked
+    assert set(tracker.last_warnings) <= {"no_sync"}, tracker.last_warnings
 
 
 def test_parameters_reach_their_node_and_the_params_file_lists_both(context, quick_yaml):
