@@ -209,15 +209,7 @@ def test_live_slam_node_with_the_learned_front_end(graphs, room, quick_yaml, tmp
     torch.manual_seed(0)
     superpoint, lightglue = tmp_path / "superpoint_v1.pth", tmp_path / "superpoint_lightglue.pth"
     torch.save(SuperPoint().state_dict(), superpoint)
-    glue = LightGlue().state_dict()  # layers that only nudge the descriptors, a head that compares them
-    for key in glue:
-        if ".ffn.3." in key:
-            glue[key] *= 0.01
-    glue["log_assignment.8.final_proj.weight"] = torch.eye(256) * 16.0
-    glue["log_assignment.8.final_proj.bias"] = torch.zeros(256)
-    glue["log_assignment.8.matchability.weight"] = torch.zeros(1, 256)
-    glue["log_assignment.8.matchability.bias"] = torch.full((1,), 6.0)
-    torch.save(glue, lightglue)
+    torch.save(LightGlue().state_dict(), lightglue)
     learned = tmp_path / "learned.yaml"
     learned.write_text(yaml.safe_dump({"features": {
         "front_end": "superpoint_lightglue", "superpoint_weights": str(superpoint),
