@@ -30,14 +30,17 @@ RECORDER = r'''
 import sys, time, json, rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 rclpy.init()
 node = Node("bench_recorder")
 got = []
+qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT if sys.argv[2] == "recorded"
+                 else ReliabilityPolicy.RELIABLE)
 node.create_subscription(Image, "/camera/color/image_raw", lambda m: got.append(
-    (time.monotonic(), m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)),
-    QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT if sys.argv[2] == "recorded"
-               else ReliabilityPolicy.RELIABLE))
+    (time.monotonic(), m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)), qos)
+# The other two topics as a tracker takes them (the player waits for a subscriber on each).
+node.create_subscription(Image, "/camera/depth/image_raw", lambda m: None, qos)
+node.create_subscription(CameraInfo, "/camera/color/camera_info", lambda m: None, qos)
 print("ready", flush=True)
 end = time.monotonic() + float(sys.argv[1])
 while time.monotonic() < end:
@@ -84,7 +87,8 @@ def replay_timing(bag: Path, sequence, qos: str) -> None:
                                 stdout=subprocess.PIPE, text=True)
     assert recorder.stdout.readline().strip() == "ready"
     player = subprocess.run([sys.executable, "-m", "hero_slam_ros.replay", "--ros-args", "-p", f"bag:={bag}",
-                             "-p", "delay:=2.0", "-p", "topics:=[/camera/color/image_raw,/camera/depth/image_raw,"
+                             "-p", "wait_for_subscribers:=true", "-p", "delay:=0.5",
+                             "-p", "topics:=[/camera/color/image_raw,/camera/depth/image_raw,"
                              "/camera/color/camera_info]", "-p", f"qos:={qos}"], env=env, capture_output=True,
                             text=True)
     got = json.loads(recorder.communicate()[0].strip().splitlines()[-1])

@@ -120,6 +120,8 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip S seconds at the start")
     play.add_argument("--topics", nargs="+", default=[], help="play only these topics")
     play.add_argument("--delay", type=float, default=0.0, metavar="S", help="wait S seconds before playing")
+    play.add_argument("--wait-for-subscribers", action="store_true",
+                      help="start once every played topic has a subscriber (then --delay)")
     play.add_argument("--reliable", action="store_true",
                       help="publish every topic reliable (recorded camera topics are best effort)")
 
@@ -177,7 +179,8 @@ def _replay(args: argparse.Namespace) -> int:
         raise UserError(f"replay needs the ROS 2 side (hero_slam_ros, rclpy): {exc}") from None
     params = {"bag": str(args.bag), "rate": repr(float(args.rate)), "loop": str(args.loop).lower(),
               "clock": str(args.clock).lower(), "start_offset": repr(float(args.start_offset)),
-              "delay": repr(float(args.delay)), "qos": "reliable" if args.reliable else "recorded"}
+              "delay": repr(float(args.delay)), "wait_for_subscribers": str(args.wait_for_subscribers).lower(),
+              "qos": "reliable" if args.reliable else "recorded"}
     if args.topics:
         params["topics"] = "[" + ",".join(args.topics) + "]"
     return replay_main(["hero-slam-replay", "--ros-args", *[a for k, v in params.items() for a in ("-p", f"{k}:={v}")]])

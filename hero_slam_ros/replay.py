@@ -4,8 +4,11 @@ ros2 bag (rosbag2_py) is not a wheel, so this plays bags with ``rosbags``: messa
 time order and published as the serialized bytes they are stored as (no deserialising), each at
 ``t0 + (bag time - first - start_offset) / rate`` on the steady clock, with the recorded QoS
 (reliability, durability, depth) of each topic (or all reliable: ``qos``), and ``/clock`` (rosgraph_msgs/Clock, the bag
-time) for nodes running with ``use_sim_time`` when ``clock`` is set. ``loop`` starts over at the
-end; otherwise the node reports and exits when the bag is done.
+time) for nodes running with ``use_sim_time`` when ``clock`` is set. ``wait_for_subscribers`` holds
+the start until every played topic has a matched subscription (as ROS 1's ``rosbag play
+--wait-for-subscribers``): a bag's first frames are otherwise lost to nodes still in discovery,
+however long a fixed ``delay``. ``loop`` starts over at the end; otherwise the node reports and
+exits when the bag is done.
 
 For tests and benchmarks: ``published`` (messages per topic), ``lateness_ms`` (publish time
 minus scheduled time of every message), ``finished`` (an Event).
@@ -35,6 +38,7 @@ from .runtime import WorkerNode, run_nodes
 NODE_NAME = "replay"
 CLOCK_PERIOD_S = 0.025  # /clock while waiting for the next message: 40 Hz, as ros2 bag play
 PROGRESS_PERIOD_S = 5.0
+SUBSCRIBER_POLL_S = 0.05
 
 
 def _positive(value: float) -> str | None:
@@ -49,6 +53,7 @@ REPLAY_SPECS: list[Spec] = [
     Spec("start_offset", 0.0, "skip this many seconds at the start of the bag", minimum=0.0),
     Spec("delay", 0.0, "wait this many seconds before playing (lets subscribers connect)", minimum=0.0,
          maximum=3600.0),
+    Spec("wait_for_subscribers", False, "start only once every played topic has a subscriber (then the delay)"),
     Spec("topics", [], "play only these topics (empty = all)"),
     Spec("qos", "recorded", "recorded: each topic's recorded QoS (cameras: best effort, which may drop large "
          "images); reliable: every topic reliable (with the tracker's qos reliable: no frame lost)",
@@ -154,8 +159,27 @@ class ReplayNode(WorkerNode):
                     return False
                 self._cond.wait(min(deadline - now, CLOCK_PERIOD_S if self._clock_pub else deadline - now))
 
+    def _wait_for_subscribers(self) -> bool:
+        """Until each played topic has a matched subscription (False when stopping), naming the
+        topics still without one every few seconds."""
+        started = time.monotonic()
+        last_report = started - PROGRESS_PERIOD_S  # name them at once, then every few seconds
+        while True:
+            missing = [t for t, pub in self._bag_publishers.items() if pub.get_subscription_count() == 0]
+            if not missing:
+                self.get_logger().info(f"every topic has a subscriber after {time.monotonic() - started:.1f} s")
+                return True
+            if time.monotonic() - last_report >= PROGRESS_PERIOD_S:
+                last_report = time.monotonic()
+                self.get_logger().info(f"waiting for a subscriber on {', '.join(missing)}")
+            with self._cond:
+                if self._cond.wait_for(lambda: self._stop, timeout=SUBSCRIBER_POLL_S):
+                    return False
+
     def _play(self) -> None:
         try:
+            if self.params["wait_for_subscribers"] and not self._wait_for_subscribers():
+                return
             with self._cond:
                 self._cond.wait_for(lambda: self._stop, timeout=self.params["delay"])
             while not self._stop:

@@ -88,7 +88,7 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
                                   "/ground_truth/pose": (PoseStamped, RELIABLE), "/clock": (Clock, BEST_EFFORT)})
     replay = ReplayNode(context=context, parameter_overrides=[
         Parameter("bag", value=str(bag)), Parameter("rate", value=1.0), Parameter("clock", value=True),
-        Parameter("delay", value=1.0)])
+        Parameter("wait_for_subscribers", value=True), Parameter("delay", value=0.5)])
     executor = SingleThreadedExecutor(context=context)
     for node in (replay, recorder.node):
         executor.add_node(node)
@@ -143,6 +143,40 @@ def test_start_offset_loop_topics_and_reliable_qos(context, bag, room):
     assert replay.finished.is_set()
 
 
+def test_waits_for_a_subscriber_on_every_played_topic(context, bag, room):
+    rclpy.init(context=context)
+    topics = ["/camera/color/camera_info", "/ground_truth/pose"]
+    replay = ReplayNode(context=context, parameter_overrides=[
+        Parameter("bag", value=str(bag)), Parameter("rate", value=20.0), Parameter("topics", value=topics),
+        Parameter("qos", value="reliable"), Parameter("wait_for_subscribers", value=True)])
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(replay)
+    recorder = None
+    try:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert not replay.published  # nobody listens: the 20 s bag at 20x would be over
+        recorder = Recorder(context, {"/camera/color/camera_info": (CameraInfo, RELIABLE)})
+        executor.add_node(recorder.node)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert not replay.published  # one of the two topics still has no subscriber
+        truth = Recorder(context, {"/ground_truth/pose": (PoseStamped, RELIABLE)})
+        executor.add_node(truth.node)
+        spin_until(executor, replay.finished.is_set, "the end of the bag")
+        spin_until(executor, lambda: len(recorder.got["/camera/color/camera_info"]) == len(room), "every frame", 5)
+        stamps = [conv.stamp_to_ns(m.header.stamp) for _, m in recorder.got["/camera/color/camera_info"]]
+        assert stamps == [round(f.timestamp * 1e9) for f in room]  # from the first frame on
+        truth.node.destroy_node()
+    finally:
+        replay.destroy_node()
+        if recorder is not None:
+            recorder.node.destroy_node()
+        executor.shutdown()
+
+
 def test_bad_replay_requests(context, bag, tmp_path, capsys):
     rclpy.init(context=context)
     with pytest.raises(DatasetError, match="bag not found"):
@@ -193,7 +227,7 @@ def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
                                   "/cloud": (PointCloud2, LATCHED), "/ground_truth/pose": (PoseStamped, RELIABLE)})
     replay = ReplayNode(context=context, parameter_overrides=[
         Parameter("bag", value=str(bag)), Parameter("rate", value=rate), Parameter("clock", value=True),
-        Parameter("delay", value=1.5)])
+        Parameter("wait_for_subscribers", value=True), Parameter("delay", value=0.5)])
     executor = SingleThreadedExecutor(context=context)
     nodes = [*slam.nodes, recorder.node, replay]
     for node in nodes:
