@@ -109,6 +109,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="intrinsics of a TUM-format folder recorded with another camera")
     conv.add_argument("--topics", default=None, metavar="color=/a,depth=/b,...",
                       help="topic names other than the defaults (color, depth, camera_info, ground_truth, tf, tf_static)")
+    conv.add_argument("--raw-images", action="store_true",
+                      help="the images as recorded, with the distortion in camera_info's D (default: undistorted, D = 0)")
     conv.add_argument("--overwrite", action="store_true", help="replace an existing BAG (once the new one is complete)")
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -166,7 +168,8 @@ def _convert(args: argparse.Namespace) -> int:
     source = {"dataset": args.kind, "source_path": str(args.path.resolve()), "interval": str(args.interval)}
     summary = convert_sequence(sequence, args.out, storage=args.storage, depth_encoding=args.depth_encoding,
                                start_s=args.start, end_s=args.end, topics=BagTopics.parse(args.topics),
-                               source=source, overwrite=args.overwrite, progress=not args.quiet)
+                               source=source, overwrite=args.overwrite, progress=not args.quiet,
+                               raw_images=args.raw_images)
     print(summary)
     return 0
 

@@ -127,6 +127,24 @@ def test_real_tum_scannet_and_replica_frames_round_trip(tmp_path):
         assert sequence.camera == tum.camera and not sequence.camera.has_distortion
         assert_frames_match(list(tum), list(sequence), MM)  # TUM's 1/5000 m steps, rounded to mm
 
+    # As the camera published them: distorted images, the distortion in camera_info's D. Read
+    # back, the bag's reader undistorts them into the dataset reader's frames.
+    bag = tmp_path / "tum_raw"
+    convert_sequence(tum, bag, progress=False, source={"dataset": "tum"}, raw_images=True)
+    topics = read_back(bag)
+    info = topics["/camera/color/camera_info"][0][1]
+    assert info.distortion_model == "plumb_bob" and tuple(info.d) == pytest.approx(tum.raw_camera.distortion)
+    assert camera_from_info(info) == tum.raw_camera and tum.raw_camera.has_distortion
+    raw = [tum.load_raw(i) for i in range(len(tum))]
+    for frame, (_, image), (_, depth) in zip(raw, topics["/camera/color/image_raw"], topics["/camera/depth/image_raw"]):
+        np.testing.assert_allclose(image_to_rgb(image), frame.color, atol=0.5 / 255 + 1e-6)  # not undistorted
+        np.testing.assert_allclose(depth_to_metres(depth)[0], frame.depth, atol=MM)
+    assert np.abs(raw[0].color - tum[0].color).max() > 0.2  # distortion does move fr1's pixels
+    sequence = BagSequence(bag)
+    assert sequence.camera == tum.camera and sequence.raw_camera == tum.raw_camera
+    assert_frames_match(list(tum), list(sequence), MM)
+    assert sequence.custom_data["images"] == "raw"
+
     scannet = ScanNetSequence(make_scannet_folder(real, tmp_path / "scene0000_00"))  # 3DMatch frames, one pose invalid
     bag = tmp_path / "scannet"
     convert_sequence(scannet, bag, storage="mcap", progress=False, source={"dataset": "scannet"})

@@ -4,8 +4,10 @@ Each frame becomes a colour image (rgb8), a depth image (16UC1 millimetres or 32
 a camera_info, all with the frame's own timestamp; with ground truth also a PoseStamped on the
 ground-truth topic and a ``/tf`` transform world -> camera_ground_truth; ``/tf_static`` carries
 camera_link -> camera_color_optical_frame (REP 103). The images are the dataset reader's
-frames: undistorted, so camera_info's D is zero, and the depth registered to the colour image
-(one frame id for both). The bag is written under a temporary name and renamed when complete,
+frames: undistorted, so camera_info's D is zero, or with ``raw_images`` the images as recorded
+and camera_info carrying the dataset's distortion (as a camera driver publishes them, for
+consumers that undistort: the tracker node, ``run --dataset bag``); the depth registered to the
+colour image either way (one frame id for both). The bag is written under a temporary name and renamed when complete,
 so an interrupted conversion leaves nothing behind.
 """
 
@@ -102,12 +104,14 @@ def convert_sequence(
     source: dict[str, str] | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    raw_images: bool = False,
 ) -> ConversionSummary:
     """Write ``sequence`` (frames ``start_s`` to ``end_s`` seconds after its first) as a rosbag2 at ``out``.
 
     ``source`` goes into the bag's custom metadata (prefixed ``hero_slam.``) next to the
-    converter version. Raises UserError for an existing ``out`` (unless ``overwrite``), an
-    unknown storage or depth encoding, or an empty selection.
+    converter version; ``raw_images``: the images as recorded, the distortion in camera_info.
+    Raises UserError for an existing ``out`` (unless ``overwrite``), an unknown storage or depth
+    encoding, or an empty selection.
     """
     from tqdm import tqdm
 
@@ -132,7 +136,8 @@ def convert_sequence(
     try:
         with Writer(partial, version=9, storage_plugin=STORAGES[storage]) as writer:
             meta = {"converter_version": converter_version(), "depth_encoding": depth_encoding,
-                    "start_s": repr(start_s), "end_s": repr(end_s), **(source or {})}
+                    "images": "raw" if raw_images else "undistorted", "start_s": repr(start_s),
+                    "end_s": repr(end_s), **(source or {})}
             for key, value in meta.items():
                 writer.set_custom_data(METADATA_PREFIX + key, str(value))
             has_truth = sequence.gt_poses is not None
@@ -159,9 +164,9 @@ def convert_sequence(
             first_ns = seconds_to_ns(float(sequence.timestamps[picked[0]]))
             write("tf_static", messages.tf_message(OPTICAL_IN_LINK, first_ns, CAMERA_LINK, COLOR_FRAME), TF_MESSAGE,
                   first_ns)
-            camera = sequence.camera
+            camera = sequence.raw_camera if raw_images else sequence.camera
             for i in tqdm(picked, unit="frame", disable=not progress, dynamic_ncols=True, desc="converting"):
-                frame = sequence[i]
+                frame = sequence.load_raw(i) if raw_images else sequence[i]
                 ns = seconds_to_ns(float(frame.timestamp))
                 write("camera_info", messages.camera_info(camera, ns, COLOR_FRAME), CAMERA_INFO, ns)
                 write("color", messages.rgb_image(frame.color, ns, COLOR_FRAME), IMAGE, ns)

@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 from rosbags.rosbag2 import Reader, ReaderError
 
-from ..datasets.base import Frame, RGBDSequence
+from ..datasets.base import Frame, UndistortingSequence
 from ..datasets.tum import pose_at
 from ..errors import DatasetError
 from ..evaluation.trajectory import associate
@@ -74,7 +74,7 @@ def bag_config_name(path: Path) -> str:
     return source if source in SHIPPED_CONFIGS else "tum"
 
 
-class BagSequence(RGBDSequence):
+class BagSequence(UndistortingSequence):
     """The frames of a rosbag2 (see the module docstring); ``topics`` names its streams."""
 
     def __init__(self, root: Path, start: int = 0, end: int | None = None, interval: int = 1,
@@ -89,9 +89,7 @@ class BagSequence(RGBDSequence):
             stamps, truth, raw = self._scan(reader, slop)
         finally:
             reader.close()
-        self._raw_camera = raw
-        self.camera = raw.without_distortion()
-        self._maps = raw.undistort_maps() if raw.has_distortion else None
+        self._set_raw_camera(raw)
         self._truth = truth
         self._entries = self.select(stamps)
 
@@ -194,8 +192,8 @@ class BagSequence(RGBDSequence):
     def __len__(self) -> int:
         return len(self._entries)
 
-    def load(self, i: int) -> Frame:
-        """Frame ``i``, streaming forward through the bag (restarting it for a backward step)."""
+    def load_raw(self, i: int) -> Frame:
+        """Frame ``i`` as stored, streaming forward through the bag (restarting it for a backward step)."""
         if self._stream is None or self._stream.next_index > i:
             self._close_stream()
             reader = open_bag(self.root)
@@ -212,9 +210,8 @@ class BagSequence(RGBDSequence):
             depth, _ = depth_to_metres(depth_msg)
         except MessageError as exc:
             raise DatasetError(f"{self.root}: frame {i} (t={wanted_color / NS_PER_S:.6f}): {exc}") from None
-        color, depth = self._raw_camera.undistort(color, depth, self._maps)
         gt = pose_at(*self._truth, wanted_color / NS_PER_S) if self._truth is not None else None
-        return Frame(i, wanted_color / NS_PER_S, color, depth, self.camera, gt)
+        return Frame(i, wanted_color / NS_PER_S, color, depth, self._raw_camera, gt)
 
     def _close_stream(self) -> None:
         if self._stream is not None:

@@ -19,7 +19,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Frame:
-    """One RGB-D observation, already undistorted.
+    """One RGB-D observation, already undistorted (but for :meth:`RGBDSequence.load_raw`'s, whose
+    camera carries the distortion still in the images).
 
     ``color`` is float32 RGB in [0, 1] (H, W, 3); ``depth`` float32 metres (H, W) with 0 for
     missing; ``gt_pose`` the 4x4 camera-to-world ground truth when the dataset has one.
@@ -99,6 +100,16 @@ class RGBDSequence(abc.ABC):
     def load(self, i: int) -> Frame:
         """Read selected frame ``i`` from disk."""
 
+    @property
+    def raw_camera(self) -> PinholeCamera:
+        """The camera the images were recorded with, distortion included."""
+        return self.camera
+
+    def load_raw(self, i: int) -> Frame:
+        """Frame ``i`` as recorded, before undistortion (its camera is :attr:`raw_camera`): what a
+        camera driver publishes, for a bag whose camera_info carries the distortion."""
+        return self.load(i)
+
     def __getitem__(self, i: int) -> Frame:
         if not 0 <= i < len(self):
             raise IndexError(i)
@@ -107,6 +118,29 @@ class RGBDSequence(abc.ABC):
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self.load(i)
+
+
+class UndistortingSequence(RGBDSequence):
+    """A sequence whose recorded images carry lens distortion (TUM's freiburg1/2, a bag's
+    camera_info D): subclasses read them as recorded (:meth:`load_raw`) and give their camera to
+    :meth:`_set_raw_camera`; :meth:`load` undistorts."""
+
+    def _set_raw_camera(self, raw: PinholeCamera) -> None:
+        self._raw_camera = raw
+        self.camera = raw.without_distortion()
+        self._maps = raw.undistort_maps() if raw.has_distortion else None  # once per sequence
+
+    @property
+    def raw_camera(self) -> PinholeCamera:
+        return self._raw_camera
+
+    @abc.abstractmethod
+    def load_raw(self, i: int) -> Frame: ...
+
+    def load(self, i: int) -> Frame:
+        raw = self.load_raw(i)
+        color, depth = self._raw_camera.undistort(raw.color, raw.depth, self._maps)
+        return Frame(i, raw.timestamp, color, depth, self.camera, raw.gt_pose)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from ..errors import DatasetError
 from ..evaluation.trajectory import associate
 from ..geometry import PinholeCamera
 from ..io.trajectory_file import read_tum_trajectory
-from .base import Frame, RGBDSequence, read_color, read_depth
+from .base import Frame, UndistortingSequence, read_color, read_depth
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +120,7 @@ class _TumEntry:
     gt_pose: np.ndarray | None
 
 
-class TumSequence(RGBDSequence):
+class TumSequence(UndistortingSequence):
     """A TUM RGB-D sequence folder (``rgb.txt``, ``depth.txt``, optional ``groundtruth.txt``).
 
     ``camera`` overrides the intrinsics/distortion otherwise chosen by the ``freiburgN``/``frN``
@@ -143,9 +143,7 @@ class TumSequence(RGBDSequence):
                 f"{self.root}: cannot tell the TUM camera (no freiburg1/2/3 or fr1/2/3 in the folder "
                 "name); pass --camera fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]"
             )
-        self._raw_camera = raw
-        self.camera = raw.without_distortion()
-        self._maps = raw.undistort_maps() if raw.has_distortion else None
+        self._set_raw_camera(raw)
 
         gt_path = self.root / "groundtruth.txt"
         self._trajectory = read_sorted_trajectory(gt_path) if gt_path.is_file() else None
@@ -191,11 +189,10 @@ class TumSequence(RGBDSequence):
     def __len__(self) -> int:
         return len(self._entries)
 
-    def load(self, i: int) -> Frame:
+    def load_raw(self, i: int) -> Frame:
         entry = self._entries[i]
         size = (self._raw_camera.width, self._raw_camera.height)
         color = read_color(entry.color_path, size)
         depth = read_depth(entry.depth_path, DEPTH_SCALE, size)
-        color, depth = self._raw_camera.undistort(color, depth, self._maps)
         gt = None if entry.gt_pose is None else entry.gt_pose.copy()
-        return Frame(i, entry.timestamp, color, depth, self.camera, gt)
+        return Frame(i, entry.timestamp, color, depth, self._raw_camera, gt)
