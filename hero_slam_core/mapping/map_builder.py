@@ -160,8 +160,9 @@ class MapBuilder:
             received = tensor.cpu().numpy().astype(np.float64)
             if self.field is None:
                 keyframes = KeyframeDatabase(self.cfg.keyframes, self.camera, self.device, seed=self.cfg.seed)
-                # Seeded like Slam's reset, without moving the process's global RNG (the tracker's).
-                with torch.random.fork_rng(devices=[]):
+                # Seeded like Slam's reset, without moving the process's global RNG (the tracker's;
+                # manual_seed also seeds CUDA's, so that state is saved and restored too).
+                with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
                     torch.manual_seed(self.cfg.seed)
                     state = initialise_map(self.cfg, self.bounds, frame, device_frame, tensor, keyframes,
                                            self.generator, self.lock, self.device)
