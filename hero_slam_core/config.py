@@ -88,6 +88,9 @@ class TrackingConfig:
     lr_rotation: float = 0.01
     lr_translation: float = 0.01
     constant_velocity: bool = True
+    # Compare each depth image at the pose the camera had when the depth was taken (its offset
+    # from the colour image, at the last tracked velocity), not at the colour image's pose.
+    depth_time_compensation: bool = True
     keep_best: bool = True  # return the lowest-loss pose rather than the last one
     # Tracking quality: loss relative to the running median of accepted frames.
     weak_loss_ratio: float = 3.0

@@ -24,6 +24,7 @@ class DeviceFrame:
     depth: torch.Tensor
     camera: PinholeCamera
     known_valid_fraction: float | None = None  # when the caller has counted already
+    depth_offset: float = 0.0  # seconds from the colour image to the depth image (Frame's)
     _intensity: torch.Tensor | None = field(default=None, init=False, repr=False)
     _depth_samples: torch.Tensor | None = field(default=None, init=False, repr=False)
 
@@ -36,6 +37,7 @@ class DeviceFrame:
             depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)).to(device),
             camera=frame.camera,
             known_valid_fraction=valid_fraction,
+            depth_offset=frame.depth_offset,
         )
 
     @property

@@ -45,6 +45,7 @@ from .tracking.tracker import (
     TrackingResult,
     constant_velocity_guess,
     motion_ratio,
+    offset_motion,
 )
 from .tracking.warping import WarpingTerm
 
@@ -322,7 +323,10 @@ class Slam:
                 ratio = motion_ratio(frame.timestamp, *self._last_stamps)
                 candidates.append(constant_velocity_guess(self._last_pose, self._before_last_pose, ratio))
             candidates.append(self._last_pose.clone())
-        result = self.tracker.track(frame, candidates, self._context(association, features))
+        # The frame's own velocity (from the last pose to its verified guess) where there is one.
+        guess = association.pose if association is not None else None
+        depth_motion = self._depth_motion(frame.depth_offset, guess, frame.timestamp)
+        result = self.tracker.track(frame, candidates, self._context(association, features, depth_motion))
         against = association.view.frame_id if association is not None else None
         if result.state == "ok" or self.relocaliser is None:
             return result, "", against
@@ -333,7 +337,7 @@ class Slam:
         for found in self.relocaliser.candidates(features, exclude=exclude):
             if found.correspondences.n_inliers <= have:
                 break
-            retry = self.tracker.track(frame, [found.pose], self._context(found, features))
+            retry = self.tracker.track(frame, [found.pose], self._context(found, features, depth_motion))
             if _STATE_RANK[retry.state] > _STATE_RANK[result.state] or (
                 retry.state == result.state and (retry.inliers or 0) > have
             ):
@@ -342,13 +346,29 @@ class Slam:
                 return retry, message, found.view.frame_id
         return result, "tracking lost" if result.state == "lost" else "", against
 
-    def _context(self, association: Association | None, features) -> TrackingContext:
+    def _context(self, association: Association | None, features, depth_motion: torch.Tensor | None) -> TrackingContext:
         if association is None:
-            return TrackingContext(features=features)
+            return TrackingContext(features=features, depth_motion=depth_motion)
         return TrackingContext(
             reference=association.view.frame, reference_pose=association.view.pose,
-            correspondences=association.correspondences, features=features,
+            correspondences=association.correspondences, features=features, depth_motion=depth_motion,
+            reference_depth_motion=association.view.depth_motion,
         )
+
+    def _depth_motion(self, depth_offset: float, pose: torch.Tensor | None = None,
+                      timestamp: float | None = None) -> torch.Tensor | None:
+        """T_colour^-1 T_depth of a depth image ``depth_offset`` seconds from its colour image, at
+        the velocity from the last remembered pose to ``pose`` (a frame's guess at ``timestamp``),
+        or without one of the last two remembered poses (after remembering a frame: its own
+        arrival). None when compensation is off, or without an offset or a motion."""
+        if not self.cfg.tracking.depth_time_compensation or self._last_pose is None:
+            return None
+        last, before_last = self._last_stamps
+        if pose is not None and last is not None and timestamp is not None:
+            return offset_motion(pose, self._last_pose, timestamp - last, depth_offset)
+        if last is None or before_last is None:
+            return None
+        return offset_motion(self._last_pose, self._before_last_pose, last - before_last, depth_offset)
 
     def _keep_reference(
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
@@ -373,7 +393,7 @@ class Slam:
         reference (its pose is the better one: the frame that fell below is already seen from
         further away), or this frame when there is none. Keyframes also serve relocalisation.
         """
-        view = PosedView(frame, features, raw.depth, pose.detach())
+        view = PosedView(frame, features, raw.depth, pose.detach(), self._depth_motion(frame.depth_offset))
         if keyframe:
             self.relocaliser.add(view)
         keep = self.cfg.tracking.reference_keep_inliers

@@ -633,7 +633,8 @@ class TrackerNode(WorkerNode):
             self._warn("depth_values", f"{where}: {invalid} depth pixels are NaN, infinite or negative; "
                        "treated as missing (0)")
         color, depth = camera.undistort(color, depth, self._maps)
-        frame = Frame(self._frame_index, seconds, color, depth, slam.camera)
+        depth_offset = (stamp_to_ns(item.depth.header.stamp) - stamp_to_ns(stamp)) / _NS
+        frame = Frame(self._frame_index, seconds, color, depth, slam.camera, depth_offset=depth_offset)
         self._frame_index += 1  # unique within the node's life (a Slam keys its trajectory by it)
         return slam, frame
 

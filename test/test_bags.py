@@ -60,6 +60,7 @@ def assert_frames_match(source, bag_frames, depth_tolerance: float) -> None:
     assert len(source) == len(bag_frames)
     for a, b in zip(source, bag_frames):
         assert b.timestamp == pytest.approx(a.timestamp, abs=1e-9)
+        assert b.depth_offset == pytest.approx(a.depth_offset, abs=1e-6)
         np.testing.assert_allclose(b.color, a.color, atol=0.5 / 255 + 1e-6)  # rgb8 quantisation
         np.testing.assert_allclose(b.depth, a.depth, atol=depth_tolerance)
         if a.gt_pose is not None:

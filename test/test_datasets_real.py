@@ -101,6 +101,9 @@ def test_tum_association_drops_the_frame_without_a_free_depth(tum_folder: Path, 
     assert frame.timestamp == 1305031102.311267
     raw_depth = cv2.imread(str(tum_folder / "depth" / "1305031102.295279.png"), cv2.IMREAD_UNCHANGED)
     assert frame.depth[255, 318] == raw_depth[255, 318] / 5000.0
+    # Each frame knows when its depth image was taken (tracking compares it at that pose).
+    assert [f.depth_offset for f in seq] == pytest.approx([0.160407 - 0.175304, 0.226738 - 0.211214,
+                                                           0.295279 - 0.311267], abs=1e-6)
 
 
 def test_tum_fr1_camera_and_undistortion(tum_folder: Path):

@@ -11,6 +11,7 @@ from hero_slam_core.config import LossWeights, RenderConfig, TrackingConfig
 from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
     PinholeCamera,
+    invert_pose,
     pose_from_params,
     se3_exp,
     update_pose,
@@ -22,6 +23,7 @@ from hero_slam_core.tracking.tracker import (
     Tracker,
     constant_velocity_guess,
     motion_ratio,
+    offset_motion,
 )
 
 CAM = PinholeCamera(120.0, 120.0, 40.0, 30.0, 80, 60)
@@ -99,6 +101,22 @@ def test_constant_velocity_scales_the_last_motion_to_the_time_elapsed():
     assert motion_ratio(6.0, None, 0.0) == motion_ratio(6.0, 1.0, 1.0) == motion_ratio(1.0, 1.0, 0.0) == 1.0
     assert motion_ratio(0.5, 1.0, 0.0) == 1.0  # out of order
     assert motion_ratio(1000.0, 1.0, 0.0) == MAX_MOTION_EXTRAPOLATION
+
+
+def test_offset_motion_is_where_the_camera_is_a_moment_later():
+    """A depth image 8 ms after its colour image on a constant-twist path sampled 0.1 s apart:
+    T(t)^-1 T(t + 0.008); None without a motion, an offset or a usable time step."""
+    start = pose_from_params(torch.tensor([0.1, -0.2, 0.05, 0.3, 0.1, -0.2]))
+    twist = torch.tensor([0.2, -0.3, 0.1, 0.5, 0.2, -0.1])  # per second
+    at = lambda t: start @ se3_exp(t * twist)  # noqa: E731
+    motion = offset_motion(at(0.2), at(0.1), 0.1, 0.008)
+    assert torch.allclose(motion, invert_pose(at(0.2)) @ at(0.208), atol=1e-6)
+    assert torch.linalg.vector_norm(motion[:3, 3]) > 3e-3  # 4.4 mm: not the identity
+    assert torch.allclose(offset_motion(at(0.2), at(0.1), 0.1, -0.008), invert_pose(at(0.2)) @ at(0.192), atol=1e-6)
+    assert offset_motion(at(0.2), None, 0.1, 0.008) is None
+    assert offset_motion(at(0.2), at(0.1), 0.1, 0.0) is None
+    assert offset_motion(at(0.2), at(0.1), 0.0, 0.008) is None
+    assert offset_motion(at(0.2), at(0.1), 0.1, float("nan")) is None
 
 
 def test_quality_states_from_loss_ratio():

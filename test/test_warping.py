@@ -364,3 +364,32 @@ def test_refinement_solves_its_own_denser_patch_set():
         errors[count] = pose_error(refined, CUR_POSE)
     assert errors[256][0] < 0.1 and errors[256][1] < 0.05 and errors[32][0] > 2 * errors[256][0], errors
     assert rows[256] > 15 * rows[32]  # 256 x 25 pixels against 32 x 9, less the patches out of view
+
+
+def test_depth_taken_apart_from_colour_is_compared_at_the_depth_cameras_pose():
+    """Kinect-like frames: each depth image rendered where the camera was a few milliseconds
+    after its colour image (6-7 mm and 0.3 degrees on), as the frames' depth motions say.
+    Refined on the depth residuals alone, the pose lands on the colour image's pose when both
+    motions are given, and millimetres off (at the depth images' poses) without them."""
+    ref_motion = pose_from_params(torch.tensor([0.003, -0.004, 0.002, 0.006, -0.003, 0.002]))
+    cur_motion = pose_from_params(torch.tensor([-0.002, 0.004, 0.003, -0.004, 0.005, -0.003]))
+
+    def kinect_frame(pose, motion, index):
+        color, _ = render_room(CAM, pose)
+        _, depth = render_room(CAM, pose @ motion)
+        return DeviceFrame.from_frame(Frame(index, float(index), color.numpy().astype(np.float32),
+                                            depth.numpy().astype(np.float32), CAM), torch.device("cpu"))
+
+    ref, cur = kinect_frame(REF_POSE, ref_motion, 0), kinect_frame(CUR_POSE, cur_motion, 1)
+    start = update_pose(CUR_POSE, torch.tensor([0.003, -0.002, 0.002]), torch.tensor([0.004, -0.004, 0.003]))
+    errors = {}
+    for given in (True, False):
+        context = TrackingContext(reference=ref, reference_pose=REF_POSE,
+                                  depth_motion=cur_motion if given else None,
+                                  reference_depth_motion=ref_motion if given else None)
+        term = WarpingTerm(WarpingConfig(losses=["depth"]))
+        assert term.prepare(cur, context)
+        refined, _ = refine_pose(start, term.linearise, 10)
+        errors[given] = pose_error(refined, CUR_POSE)
+    assert errors[True][0] < 0.05 and errors[True][1] < 0.03, errors  # cm, degrees
+    assert errors[False][0] > 0.5, errors

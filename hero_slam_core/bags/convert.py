@@ -1,7 +1,8 @@
 """Dataset sequence -> rosbag2 (``hero-slam convert``), with ``rosbags`` and the Jazzy typestore.
 
 Each frame becomes a colour image (rgb8), a depth image (16UC1 millimetres or 32FC1 metres) and
-a camera_info, all with the frame's own timestamp; with ground truth also a PoseStamped on the
+a camera_info, with the frame's own timestamps (the depth image's own: TUM's are up to 20 ms
+from the colour image's); with ground truth also a PoseStamped on the
 ground-truth topic and a ``/tf`` transform world -> camera_ground_truth; ``/tf_static`` carries
 camera_link -> camera_color_optical_frame (REP 103). The images are the dataset reader's
 frames: undistorted, so camera_info's D is zero, or with ``raw_images`` the images as recorded
@@ -170,7 +171,9 @@ def convert_sequence(
                 ns = seconds_to_ns(float(frame.timestamp))
                 write("camera_info", messages.camera_info(camera, ns, COLOR_FRAME), CAMERA_INFO, ns)
                 write("color", messages.rgb_image(frame.color, ns, COLOR_FRAME), IMAGE, ns)
-                write("depth", messages.depth_image(frame.depth, ns, COLOR_FRAME, depth_encoding), IMAGE, ns)
+                depth_ns = seconds_to_ns(float(frame.timestamp) + frame.depth_offset)  # its own stamp
+                write("depth", messages.depth_image(frame.depth, depth_ns, COLOR_FRAME, depth_encoding), IMAGE,
+                      depth_ns)
                 if has_truth:
                     write("ground_truth", messages.pose_stamped(frame.gt_pose, ns, WORLD_FRAME), POSE_STAMPED, ns)
                     write("tf", messages.tf_message(frame.gt_pose, ns, WORLD_FRAME, GROUND_TRUTH_FRAME), TF_MESSAGE,

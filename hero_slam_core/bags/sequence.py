@@ -211,7 +211,8 @@ class BagSequence(UndistortingSequence):
         except MessageError as exc:
             raise DatasetError(f"{self.root}: frame {i} (t={wanted_color / NS_PER_S:.6f}): {exc}") from None
         gt = pose_at(*self._truth, wanted_color / NS_PER_S) if self._truth is not None else None
-        return Frame(i, wanted_color / NS_PER_S, color, depth, self._raw_camera, gt)
+        return Frame(i, wanted_color / NS_PER_S, color, depth, self._raw_camera, gt,
+                     (wanted_depth - wanted_color) / NS_PER_S)
 
     def _close_stream(self) -> None:
         if self._stream is not None:

@@ -23,7 +23,9 @@ class Frame:
     camera carries the distortion still in the images).
 
     ``color`` is float32 RGB in [0, 1] (H, W, 3); ``depth`` float32 metres (H, W) with 0 for
-    missing; ``gt_pose`` the 4x4 camera-to-world ground truth when the dataset has one.
+    missing; ``gt_pose`` the 4x4 camera-to-world ground truth when the dataset has one (at the
+    colour image's time); ``depth_offset`` the seconds from the colour image to the depth image
+    (a Kinect's two cameras are not triggered together: TUM pairs them up to 20 ms apart).
     """
 
     index: int
@@ -32,6 +34,7 @@ class Frame:
     depth: np.ndarray
     camera: PinholeCamera
     gt_pose: np.ndarray | None = None
+    depth_offset: float = 0.0
 
     def __post_init__(self):
         h, w = self.depth.shape[:2]
@@ -140,7 +143,7 @@ class UndistortingSequence(RGBDSequence):
     def load(self, i: int) -> Frame:
         raw = self.load_raw(i)
         color, depth = self._raw_camera.undistort(raw.color, raw.depth, self._maps)
-        return Frame(i, raw.timestamp, color, depth, self.camera, raw.gt_pose)
+        return Frame(i, raw.timestamp, color, depth, self.camera, raw.gt_pose, raw.depth_offset)
 
 
 @dataclass(frozen=True)

@@ -118,6 +118,7 @@ class _TumEntry:
     color_path: Path
     depth_path: Path
     gt_pose: np.ndarray | None
+    depth_offset: float  # depth stamp - colour stamp (s)
 
 
 class TumSequence(UndistortingSequence):
@@ -167,7 +168,7 @@ class TumSequence(UndistortingSequence):
         for i, j in pairs:
             stamp = rgb[i][0]
             gt = pose_at(*self._trajectory, stamp) if self._trajectory is not None else None
-            entries.append(_TumEntry(stamp, self.root / rgb[i][1], self.root / depth[j][1], gt))
+            entries.append(_TumEntry(stamp, self.root / rgb[i][1], self.root / depth[j][1], gt, depth[j][0] - stamp))
         return entries
 
     @property
@@ -195,4 +196,4 @@ class TumSequence(UndistortingSequence):
         color = read_color(entry.color_path, size)
         depth = read_depth(entry.depth_path, DEPTH_SCALE, size)
         gt = None if entry.gt_pose is None else entry.gt_pose.copy()
-        return Frame(i, entry.timestamp, color, depth, self._raw_camera, gt)
+        return Frame(i, entry.timestamp, color, depth, self._raw_camera, gt, entry.depth_offset)

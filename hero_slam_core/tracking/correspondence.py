@@ -27,6 +27,7 @@ class PosedView:
     features: FrameFeatures
     depth: np.ndarray  # (H, W) metres, host copy for keypoint lifting
     pose: torch.Tensor  # (4, 4) camera-to-world
+    depth_motion: torch.Tensor | None = None  # T_colour^-1 T_depth when the depth was taken apart
 
     @property
     def frame_id(self) -> int:

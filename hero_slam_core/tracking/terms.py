@@ -37,6 +37,10 @@ class TrackingContext:
     reference_pose: torch.Tensor | None = None
     correspondences: Correspondences | None = None
     features: FrameFeatures | None = None
+    # Depth camera in the colour camera (T_colour^-1 T_depth) of this frame and of the
+    # reference, when their depth images were taken apart from the colour ones (None: together).
+    depth_motion: torch.Tensor | None = None
+    reference_depth_motion: torch.Tensor | None = None
 
 
 class TrackingTerm(abc.ABC):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -52,6 +53,17 @@ def constant_velocity_guess(
         return orthonormalise(previous @ invert_pose(before_previous) @ previous)
     step = se3_exp(ratio * se3_log(invert_pose(before_previous) @ previous))
     return orthonormalise(previous @ step)
+
+
+def offset_motion(
+    previous: torch.Tensor, before_previous: torch.Tensor | None, step_s: float, offset_s: float
+) -> torch.Tensor | None:
+    """T(t)^-1 T(t + offset): where the camera is ``offset_s`` after ``previous``, moving as it did
+    over the ``step_s`` from ``before_previous`` (the pose of a depth image taken ``offset_s``
+    after its colour image, in the colour camera). None without a motion or an offset."""
+    if before_previous is None or offset_s == 0.0 or not step_s > 0 or not math.isfinite(offset_s):
+        return None
+    return se3_exp((offset_s / step_s) * se3_log(invert_pose(before_previous) @ previous))
 
 
 class Tracker:

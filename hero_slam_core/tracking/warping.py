@@ -134,6 +134,9 @@ class WarpingTerm(TrackingTerm):
         device = frame.depth.device
         self._frame = frame
         self._ref_pose = context.reference_pose
+        # The current depth image is compared at the depth camera's pose: pose @ depth_motion.
+        self._depth_from_colour = invert_pose(context.depth_motion) if context.depth_motion is not None else None
+        self._reference_depth_apart = context.reference_depth_motion is not None
         have_keypoints = corr is not None and corr.verified and corr.n_inliers >= _MIN_KEYPOINTS
         self._kp = None
         self._unit_slopes = torch.eye(2, device=device)[:, :, None]  # (2, 2, 1): (1, 0) and (0, 1) as columns
@@ -152,13 +155,15 @@ class WarpingTerm(TrackingTerm):
             verified, cfg = (corr if have_keypoints else None), self.cfg
             if cfg.gn_patches == cfg.n_patches:  # one list of centres, normals and planes for both
                 sizes = list(dict.fromkeys([*cfg.patch_sizes, cfg.gn_patch_size]))
-                by_size = dict(zip(sizes, self._prepare_patches(ref, verified, cfg.n_patches, sizes)))
+                by_size = dict(zip(sizes, self._prepare_patches(ref, verified, cfg.n_patches, sizes,
+                                                                context.reference_depth_motion)))
                 if by_size:
                     self._patches = [by_size[size] for size in cfg.patch_sizes]
                     self._gn_patches = [by_size[cfg.gn_patch_size]]
             else:  # each count its own grid: the steepest pixel of a coarser cell is a stronger one
-                self._patches = self._prepare_patches(ref, verified, cfg.n_patches, cfg.patch_sizes)
-                self._gn_patches = self._prepare_patches(ref, verified, cfg.gn_patches, [cfg.gn_patch_size])
+                motion = context.reference_depth_motion
+                self._patches = self._prepare_patches(ref, verified, cfg.n_patches, cfg.patch_sizes, motion)
+                self._gn_patches = self._prepare_patches(ref, verified, cfg.gn_patches, [cfg.gn_patch_size], motion)
         self._ready = self._kp is not None or bool(self._patches)
         return self._ready
 
@@ -186,9 +191,13 @@ class WarpingTerm(TrackingTerm):
         inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
         return u[inside], v[inside]
 
-    def _prepare_patches(self, ref: DeviceFrame, corr, count: int, sizes: list[int]) -> list[dict[str, torch.Tensor]]:
+    def _prepare_patches(
+        self, ref: DeviceFrame, corr, count: int, sizes: list[int], depth_motion: torch.Tensor | None = None,
+    ) -> list[dict[str, torch.Tensor]]:
         """``count`` patches of each size around the same centres, lifted onto their depth
-        planes; none with too few usable centres."""
+        planes; none with too few usable centres. With the reference's ``depth_motion`` the
+        planes and measured points, lifted in its depth camera, are moved into its colour camera
+        (whose pose the reference's is), and the plane points are those on the colour pixels' rays."""
         u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 + self.cfg.normal_step + 1)
         normal, ok = depth_normals(ref, u, v, self.cfg.normal_step)
         centre_z = ref.depth[v, u]
@@ -199,6 +208,10 @@ class WarpingTerm(TrackingTerm):
         if len(u) < _MIN_PATCHES:
             return []
         plane_d = (normal * centre_dir * centre_z[:, None]).sum(-1)  # n . X = d, X the centre point
+        if depth_motion is not None:  # the plane n . X = d in the colour camera: n' = R n, d' = d + n' . t
+            rotation, translation = depth_motion[:3, :3], depth_motion[:3, 3]
+            normal = normal @ rotation.T
+            plane_d = plane_d + normal @ translation
         patches = []
         for size in sizes:
             r = torch.arange(size, device=u.device) - size // 2
@@ -207,10 +220,13 @@ class WarpingTerm(TrackingTerm):
             dirs = pixel_directions(ref.camera, pu.float(), pv.float())  # (N, P, 3)
             on_plane = dirs * (plane_d[:, None] / (dirs * normal[:, None]).sum(-1).clamp_max(-1e-6))[..., None]
             measured_z = ref.depth[pv, pu]
+            measured = dirs * measured_z[..., None]
+            if depth_motion is not None:
+                measured = measured @ rotation.T + translation
             intensity = ref.intensity_with_gradients[0, pv, pu]
             patches.append({
                 "plane_points": on_plane,
-                "measured_points": dirs * measured_z[..., None],
+                "measured_points": measured,
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
                 "intensity_centred": intensity - intensity.mean(1, keepdim=True),
@@ -267,6 +283,8 @@ class WarpingTerm(TrackingTerm):
         current frame measures there (a patch straddling an occluding edge is dropped). The depth
         tests are decided at one pose and kept while the pose stays near it (see
         _refresh_visibility), so the losses are smooth functions of the pose between refreshes.
+        The depth side (what is measured, and the moved points it is compared with) is in the
+        depth camera when the depth image was taken apart from the colour image.
         """
         frame = self._frame
         h, w = frame.depth.shape
@@ -274,9 +292,18 @@ class WarpingTerm(TrackingTerm):
         u, v, z = project(frame.camera, moved_plane)  # (N, P)
         inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
         grid = pixel_grid(u, v, w, h)
-        # Depth, validity (a blend with a missing pixel is no measurement) and depth slopes.
-        seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, grid, u.shape)
         moved_measured = patch["measured_points"] @ rotation.T + translation
+        depth_grid = grid
+        if self._depth_from_colour is not None or self._reference_depth_apart:
+            # The measured points left the colour pixels' rays (the reference's depth camera was
+            # elsewhere): each is compared with the depth at its own pixel in the depth camera.
+            if self._depth_from_colour is not None:
+                to_depth = self._depth_from_colour
+                moved_measured = moved_measured @ to_depth[:3, :3].T + to_depth[:3, 3]
+            depth_u, depth_v, _ = project(frame.camera, moved_measured)
+            depth_grid = pixel_grid(depth_u, depth_v, w, h)
+        # Depth, validity (a blend with a missing pixel is no measurement) and depth slopes.
+        seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, depth_grid, u.shape)
         if "consistent" not in patch:
             moved_z = moved_measured[..., 2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
