@@ -355,16 +355,15 @@ class Slam:
             reference_depth_motion=association.view.depth_motion,
         )
 
-    def _depth_motion(self, depth_offset: float, pose: torch.Tensor | None = None,
-                      timestamp: float | None = None) -> torch.Tensor | None:
-        """T_colour^-1 T_depth of a depth image ``depth_offset`` seconds from its colour image, at
-        the velocity from the last remembered pose to ``pose`` (a frame's guess at ``timestamp``),
-        or without one of the last two remembered poses (after remembering a frame: its own
-        arrival). None when compensation is off, or without an offset or a motion."""
+    def _depth_motion(self, depth_offset: float, pose: torch.Tensor | None, timestamp: float) -> torch.Tensor | None:
+        """T_colour^-1 T_depth of the frame about to be tracked, its depth image ``depth_offset``
+        seconds from its colour image: at the velocity from the last remembered pose to ``pose``
+        (its verified guess), else of the last motion. None when compensation is off, or
+        without an offset or a motion."""
         if not self.cfg.tracking.depth_time_compensation or self._last_pose is None:
             return None
         last, before_last = self._last_stamps
-        if pose is not None and last is not None and timestamp is not None:
+        if pose is not None and last is not None:
             return offset_motion(pose, self._last_pose, timestamp - last, depth_offset)
         if last is None or before_last is None:
             return None
@@ -393,7 +392,12 @@ class Slam:
         reference (its pose is the better one: the frame that fell below is already seen from
         further away), or this frame when there is none. Keyframes also serve relocalisation.
         """
-        view = PosedView(frame, features, raw.depth, pose.detach(), self._depth_motion(frame.depth_offset))
+        last, before_last = self._last_stamps
+        arrival = None
+        if (self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0 and before_last is not None
+                and self._before_last_pose is not None):
+            arrival = (self._before_last_pose, last - before_last)
+        view = PosedView(frame, features, raw.depth, pose.detach(), arrival)
         if keyframe:
             self.relocaliser.add(view)
         keep = self.cfg.tracking.reference_keep_inliers

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -17,6 +18,7 @@ from ..config import FeatureConfig
 from ..features.base import FrameFeatures, FrontEnd
 from ..features.verification import Correspondences, verify_matches
 from ..frames import DeviceFrame
+from .tracker import offset_motion
 
 
 @dataclass
@@ -27,11 +29,21 @@ class PosedView:
     features: FrameFeatures
     depth: np.ndarray  # (H, W) metres, host copy for keypoint lifting
     pose: torch.Tensor  # (4, 4) camera-to-world
-    depth_motion: torch.Tensor | None = None  # T_colour^-1 T_depth when the depth was taken apart
+    # How the camera arrived (the pose before, seconds before), when its depth image was taken
+    # apart from the colour one and the tracker compensates for it.
+    arrival: tuple[torch.Tensor, float] | None = None
 
     @property
     def frame_id(self) -> int:
         return self.frame.index
+
+    @cached_property
+    def depth_motion(self) -> torch.Tensor | None:
+        """T_colour^-1 T_depth at the arrival velocity, worked out when the view is first used as
+        a reference (most tracked frames never are)."""
+        if self.arrival is None:
+            return None
+        return offset_motion(self.pose, self.arrival[0], self.arrival[1], self.frame.depth_offset)
 
 
 @dataclass
