@@ -8,8 +8,8 @@ camera_link -> camera_color_optical_frame (REP 103). The images are the dataset 
 frames: undistorted, so camera_info's D is zero, or with ``raw_images`` the images as recorded
 and camera_info carrying the dataset's distortion (as a camera driver publishes them, for
 consumers that undistort: the tracker node, ``run --dataset bag``); the depth registered to the
-colour image either way (one frame id for both). The bag is written under a temporary name and renamed when complete,
-so an interrupted conversion leaves nothing behind.
+colour image either way (one frame id for both). The bag is written under a temporary name and
+renamed when complete, so an interrupted conversion leaves nothing behind.
 """
 
 from __future__ import annotations
