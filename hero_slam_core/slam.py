@@ -362,12 +362,19 @@ class Slam:
         without an offset or a motion."""
         if not self.cfg.tracking.depth_time_compensation or self._last_pose is None:
             return None
-        last, before_last = self._last_stamps
+        last = self._last_stamps[0]
         if pose is not None and last is not None:
             return offset_motion(pose, self._last_pose, timestamp - last, depth_offset)
-        if last is None or before_last is None:
+        arrival = self._last_arrival()
+        return offset_motion(self._last_pose, *arrival, depth_offset) if arrival is not None else None
+
+    def _last_arrival(self) -> tuple[torch.Tensor, float] | None:
+        """The pose before the last remembered one and the seconds between the two (None
+        without both): how the camera arrived at its last pose."""
+        last, before_last = self._last_stamps
+        if last is None or before_last is None or self._before_last_pose is None:
             return None
-        return offset_motion(self._last_pose, self._before_last_pose, last - before_last, depth_offset)
+        return self._before_last_pose, last - before_last
 
     def _keep_reference(
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
@@ -392,12 +399,8 @@ class Slam:
         reference (its pose is the better one: the frame that fell below is already seen from
         further away), or this frame when there is none. Keyframes also serve relocalisation.
         """
-        last, before_last = self._last_stamps
-        arrival = None
-        if (self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0 and before_last is not None
-                and self._before_last_pose is not None):
-            arrival = (self._before_last_pose, last - before_last)
-        view = PosedView(frame, features, raw.depth, pose.detach(), arrival)
+        compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
+        view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
         if keyframe:
             self.relocaliser.add(view)
         keep = self.cfg.tracking.reference_keep_inliers

@@ -42,6 +42,12 @@ def motion_ratio(timestamp: float, previous: float | None, before_previous: floa
     return min((timestamp - previous) / (previous - before_previous), MAX_MOTION_EXTRAPOLATION)
 
 
+def scaled_motion(previous: torch.Tensor, before_previous: torch.Tensor, ratio: float) -> torch.Tensor:
+    """(T_{t-2}^-1 T_{t-1})^ratio: the last motion, in the camera frame, continued for ``ratio``
+    times its duration at the same twist."""
+    return se3_exp(ratio * se3_log(invert_pose(before_previous) @ previous))
+
+
 def constant_velocity_guess(
     previous: torch.Tensor, before_previous: torch.Tensor | None, ratio: float = 1.0
 ) -> torch.Tensor:
@@ -51,8 +57,7 @@ def constant_velocity_guess(
         return previous.clone()
     if ratio == 1.0:
         return orthonormalise(previous @ invert_pose(before_previous) @ previous)
-    step = se3_exp(ratio * se3_log(invert_pose(before_previous) @ previous))
-    return orthonormalise(previous @ step)
+    return orthonormalise(previous @ scaled_motion(previous, before_previous, ratio))
 
 
 def offset_motion(
@@ -63,7 +68,7 @@ def offset_motion(
     after its colour image, in the colour camera). None without a motion or an offset."""
     if before_previous is None or offset_s == 0.0 or not step_s > 0 or not math.isfinite(offset_s):
         return None
-    return se3_exp((offset_s / step_s) * se3_log(invert_pose(before_previous) @ previous))
+    return scaled_motion(previous, before_previous, offset_s / step_s)
 
 
 class Tracker:
