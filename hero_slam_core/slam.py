@@ -156,6 +156,7 @@ class Slam:
             self._reference: PosedView | None = None
             self._reference_support: int | None = None  # inliers of the first frame tracked against it
             self._supported: PosedView | None = None  # newest frame that kept the reference
+            self._latest: PosedView | None = None  # newest tracked (not lost) frame
             self.relocaliser = (
                 Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
                             self.cfg.tracking.relocalisation_min_inliers)
@@ -330,19 +331,25 @@ class Slam:
         against = association.view.frame_id if association is not None else None
         if result.state == "ok" or self.relocaliser is None:
             return result, "", against
-        # Weak or lost: a recent keyframe may explain this frame better than the last one does
-        # (a jump back to a known place, or the last frame was a poor reference).
+        # Weak or lost: a recent keyframe may explain this frame better than the reference does
+        # (a jump back to a known place, or the reference was a poor one), or the newest tracked
+        # frame may (fast motion took the camera away from an older reference).
         exclude = self._reference.frame_id if self._reference is not None else None
         have = result.inliers or 0
-        for found in self.relocaliser.candidates(features, exclude=exclude):
+        recent = [view for view in (self._latest, self._supported) if view is not None]
+        for found in self.relocaliser.candidates(features, exclude=exclude, recent=recent):
             if found.correspondences.n_inliers <= have:
                 break
             retry = self.tracker.track(frame, [found.pose], self._context(found, features, depth_motion))
+            # More inliers with the same state is evidence for a keyframe, not for a newer frame
+            # than the reference (closer in time, it has more anyway): that one must do better.
+            newer = any(found.view is view for view in recent)
             if _STATE_RANK[retry.state] > _STATE_RANK[result.state] or (
-                retry.state == result.state and (retry.inliers or 0) > have
+                not newer and retry.state == result.state and (retry.inliers or 0) > have
             ):
                 self.relocalisations += 1
-                message = f"relocalised against keyframe {found.view.frame_id} ({retry.inliers} inliers)"
+                kind = "frame" if newer else "keyframe"
+                message = f"relocalised against {kind} {found.view.frame_id} ({retry.inliers} inliers)"
                 return retry, message, found.view.frame_id
         return result, "tracking lost" if result.state == "lost" else "", against
 
@@ -401,6 +408,7 @@ class Slam:
         """
         compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
         view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
+        self._latest = view
         if keyframe:
             self.relocaliser.add(view)
         keep = self.cfg.tracking.reference_keep_inliers

@@ -426,6 +426,27 @@ def test_verify_needs_min_inliers_and_six_points(exact_scene, count, min_inliers
         assert corr.relative is None and not corr.inliers.any()
 
 
+def test_verify_counts_the_inliers_of_the_refined_pose_not_of_the_ransac_consensus(exact_scene):
+    """20 exact matches and 30 from a coarse pyramid level (sigma 2) that sit 4 px off: RANSAC's
+    3 px consensus holds only the exact ones, the refined pose tolerates the coarse ones (6 px)."""
+    ref, cur, depth, truth, corrupt, _ = exact_scene
+    clean = np.flatnonzero(~corrupt)[:50]
+    rng = np.random.default_rng(5)
+    angle = rng.uniform(0, 2 * np.pi, 30)
+    shifted = cur.keypoints.copy()
+    shifted[clean[20:]] += 4.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    sigmas = np.ones(len(shifted), np.float32)
+    sigmas[clean[20:]] = 2.0
+    coarse = FrameFeatures(shifted, cur.descriptors, cur.scores, cur.image_size, sigmas=sigmas)
+    matches = np.stack([clean, clean], axis=1)
+    corr = verify_matches(ref, coarse, matches, depth, FR3, min_inliers=30)
+    assert corr.verified and corr.n_inliers == 50
+    metres, degrees = pose_error(corr.relative, truth)
+    assert metres < 0.04 and degrees < 1.0  # biased by the 4 px offsets (the motion: 10 cm)
+    # The refined count is what min_inliers tests: 50 consistent matches do not pass 51.
+    assert not verify_matches(ref, coarse, matches, depth, FR3, min_inliers=51).verified
+
+
 def test_verify_with_no_matches():
     corr = verify_matches(features(np.zeros((0, 2))), features(np.zeros((0, 2))), np.zeros((0, 2), np.int64),
                           np.ones((480, 640), np.float32), FR3)

@@ -53,7 +53,7 @@ def test_kidnapped_camera_relocalises_against_an_early_keyframe(room):
 def test_without_keyframes_to_try_the_same_jump_is_not_recovered(room):
     slam = feature_metric_slam(room, relocalisation_keyframes=0, **STRICT)
     result = slam.process(replay(room[2], 1000))
-    assert "relocalised" not in result.message
+    assert "relocalised" not in result.message  # the newest frame has more inliers, but is weak too
     assert result.state != "ok"
 
 
@@ -73,3 +73,21 @@ def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resume
     back = slam.process(replay(room[len(room) - 1], 3000))
     assert back.state in ("ok", "weak")
     assert translation_error_cm(back.pose, slam.trajectory()[1][len(room) - 1]) < 1.0
+
+
+def test_frames_that_outgrow_their_reference_are_tracked_against_the_newest_frame(room):
+    """The reference kept almost forever and no keyframes to try: frames that see less and less
+    of it (fewer than 100 verified matches = weak here) are re-tracked against the newest frame
+    (well over 100 matches), which then takes over as the reference. Without that fallback
+    frames 17-45 all end weak, with 23-98 inliers."""
+    cfg = load_config([config_path("synthetic"), config_path("cpu"), config_path("profiles/feature_metric")],
+                      {"tracking": {"reference_keep_inliers": 0.05, "relocalisation_keyframes": 0, **STRICT}})
+    slam = Slam(cfg, room.camera, bounds=room.scene_bounds)
+    results = [slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None) for i in range(len(room))]
+    assert [r.state for r in results[1:]] == ["ok"] * (len(room) - 1)
+    rescued = [r for r in results if r.message.startswith("relocalised against frame")]
+    assert 1 <= len(rescued) == slam.relocalisations <= 4  # once per reference outgrown
+    for r in rescued:
+        assert r.message == f"relocalised against frame {r.index - 1} ({r.inliers} inliers)" and r.inliers > 150
+    for r, i in zip(results, range(len(room))):
+        assert translation_error_cm(r.pose, room[i].gt_pose) < 1.0

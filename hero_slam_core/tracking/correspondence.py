@@ -8,6 +8,7 @@ a frame is lost, the search over recent keyframes.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -95,13 +96,20 @@ class Relocaliser:
     def clear(self) -> None:
         self.views.clear()
 
-    def candidates(self, features: FrameFeatures, exclude: int | None = None) -> list[Association]:
-        """Verified associations to stored keyframes, most inliers first."""
-        found = []
-        for view in reversed(self.views):
-            if view.frame_id == exclude:
+    def candidates(
+        self, features: FrameFeatures, exclude: int | None = None, recent: Sequence[PosedView] = ()
+    ) -> list[Association]:
+        """Verified associations to stored keyframes and to ``recent`` tracked frames, most
+        inliers first. Recent frames (the tracker's newest, which under fast motion may still
+        overlap a frame that its older reference no longer does) need only the tracking
+        threshold of verified matches, keyframes the stricter relocalisation one."""
+        found, tried = [], {exclude}
+        tries = [(view, None) for view in recent] + [(view, self.min_inliers) for view in reversed(self.views)]
+        for view, min_inliers in tries:
+            if view.frame_id in tried:
                 continue
-            association = self.association.associate(view, features, min_inliers=self.min_inliers)
+            tried.add(view.frame_id)
+            association = self.association.associate(view, features, min_inliers=min_inliers)
             if association.pose is not None:
                 found.append(association)
         return sorted(found, key=lambda a: -a.correspondences.n_inliers)
