@@ -404,15 +404,20 @@ class Slam:
 
         Once a frame falls below, the newest frame that still had that support becomes the
         reference (its pose is the better one: the frame that fell below is already seen from
-        further away), or this frame when there is none. Keyframes also serve relocalisation.
+        further away), or this frame when there is none. A frame relocalised against one of the
+        newest frames makes that frame the reference, for the same reason. Keyframes also serve
+        relocalisation.
         """
         compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
         view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
+        newer = next((v for v in (self._latest, self._supported) if v is not None and v.frame_id == tracked_against),
+                     None)
         self._latest = view
         if keyframe:
             self.relocaliser.add(view)
         keep = self.cfg.tracking.reference_keep_inliers
-        if self._reference is not None and tracked_against == self._reference.frame_id and keep < 1:
+        against_reference = self._reference is not None and tracked_against == self._reference.frame_id
+        if against_reference and keep < 1:
             if self._reference_support is None:
                 self._reference_support = inliers
             if inliers >= keep * self._reference_support:
@@ -421,6 +426,9 @@ class Slam:
             if self._supported is not None:
                 self._reference, self._reference_support, self._supported = self._supported, None, None
                 return
+        if not against_reference and newer is not None:
+            self._reference, self._reference_support, self._supported = newer, inliers, view
+            return
         self._reference, self._reference_support, self._supported = view, None, None
 
     def _remember(self, pose: torch.Tensor, timestamp: float) -> None:
