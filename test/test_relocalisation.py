@@ -83,11 +83,15 @@ def test_frames_that_outgrow_their_reference_are_tracked_against_the_newest_fram
     cfg = load_config([config_path("synthetic"), config_path("cpu"), config_path("profiles/feature_metric")],
                       {"tracking": {"reference_keep_inliers": 0.05, "relocalisation_keyframes": 0, **STRICT}})
     slam = Slam(cfg, room.camera, bounds=room.scene_bounds)
-    results = [slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None) for i in range(len(room))]
+    results, references = [], []
+    for i in range(len(room)):
+        results.append(slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None))
+        references.append(slam._reference.frame_id)  # white box: which frame the next one is tracked against
     assert [r.state for r in results[1:]] == ["ok"] * (len(room) - 1)
     rescued = [r for r in results if r.message.startswith("relocalised against frame")]
     assert 1 <= len(rescued) == slam.relocalisations <= 4  # once per reference outgrown
     for r in rescued:
         assert r.message == f"relocalised against frame {r.index - 1} ({r.inliers} inliers)" and r.inliers > 150
+        assert references[r.index] == r.index - 1  # that frame, tracked from the old reference, takes over
     for r, i in zip(results, range(len(room))):
         assert translation_error_cm(r.pose, room[i].gt_pose) < 1.0
