@@ -1,8 +1,8 @@
 """Feature association for tracking: match the current frame to a posed view, verify, relocalise.
 
 Features are detected once per frame; the same detections serve the match to the reference
-(the last well-tracked frame), the feature-based candidate pose, the warping losses and, when
-a frame is lost, the search over recent keyframes.
+(a recent well-tracked frame), the feature-based candidate pose, the warping losses and, when
+a frame is weak or lost, the search over the newest frames and recent keyframes.
 """
 
 from __future__ import annotations
