@@ -336,7 +336,7 @@ class Slam:
         # frame may (fast motion took the camera away from an older reference).
         exclude = self._reference.frame_id if self._reference is not None else None
         have = result.inliers or 0
-        recent = [view for view in (self._latest, self._supported) if view is not None]
+        recent = self._newest_views()
         for found in self.relocaliser.candidates(features, exclude=exclude, recent=recent):
             if found.correspondences.n_inliers <= have:
                 break
@@ -352,6 +352,12 @@ class Slam:
                 message = f"relocalised against {kind} {found.view.frame_id} ({retry.inliers} inliers)"
                 return retry, message, found.view.frame_id
         return result, "tracking lost" if result.state == "lost" else "", against
+
+    def _newest_views(self) -> list[PosedView]:
+        """The newest tracked frame and the newest that kept the reference (often the same):
+        what a weak or lost frame tries besides the keyframes, and what may become the reference
+        when it was relocalised against one."""
+        return [view for view in (self._latest, self._supported) if view is not None]
 
     def _context(self, association: Association | None, features, depth_motion: torch.Tensor | None) -> TrackingContext:
         if association is None:
@@ -410,8 +416,7 @@ class Slam:
         """
         compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
         view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
-        newer = next((v for v in (self._latest, self._supported) if v is not None and v.frame_id == tracked_against),
-                     None)
+        newer = next((v for v in self._newest_views() if v.frame_id == tracked_against), None)
         self._latest = view
         if keyframe:
             self.relocaliser.add(view)
