@@ -43,6 +43,7 @@ from .tracking.terms import RenderingTerm, TrackingContext, TrackingTerm
 from .tracking.tracker import (
     Tracker,
     TrackingResult,
+    adam_steps,
     constant_velocity_guess,
     motion_ratio,
     offset_motion,
@@ -68,10 +69,12 @@ def resolve_device(name: str) -> torch.device:
         raise ConfigError(f"unknown device '{name}' (use auto, cpu or cuda)") from None
 
 
-def warm_up_torch() -> None:
-    """torch.optim's first optimiser imports torch._dynamo (about 1 s): a node calls this at
-    startup so that its first frame does not pay it (and drop a second of camera frames)."""
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+def warm_up_torch(cfg: SlamConfig) -> None:
+    """torch.optim's first optimiser imports torch._dynamo (1.6 s, 70 MB here): a node calls
+    this at startup so that its first frame does not pay it (and drop a second of camera
+    frames). Nothing to do where no optimiser will run (feature_metric only scores its pose)."""
+    if cfg.tracking.profile != "feature_metric" or adam_steps(cfg.tracking):
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
 @dataclass

@@ -301,7 +301,7 @@ class TrackerNode(WorkerNode):
         if p["stats_period_s"] > 0:
             self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
 
-        warm_up_torch()
+        warm_up_torch(self.cfg)
         self._start_worker(self._prepare_loop, "hero-slam-prepare")
         self._start_worker(self._track_loop, "hero-slam-tracker")
         outputs = [name for name, pub in (("odometry", self._odometry_pub), ("pose", self._pose_pub),

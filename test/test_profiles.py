@@ -232,6 +232,37 @@ def test_feature_metric_trajectory_accuracy(feature_metric_run, room):
     assert np.linalg.norm(poses[-1, :3, 3] - gt_poses[-1, :3, 3]) < 0.03  # the first pose is the true one
 
 
+_OPTIMISER_PROBE = """
+import sys
+from hero_slam_core.config import config_path, load_config
+from hero_slam_core.datasets.synthetic import SyntheticSequence
+from hero_slam_core.slam import Slam, warm_up_torch
+profile, root = sys.argv[1], sys.argv[2]
+cfg = load_config([config_path("synthetic"), config_path("cpu"), config_path(f"profiles/{profile}")],
+                  {"device": "cpu", "mapping": {"first_frame_iterations": 2, "iterations": 1}})
+warm_up_torch(cfg)
+warmed = "torch._dynamo" in sys.modules
+sequence = SyntheticSequence(root)
+slam = Slam(cfg, sequence.camera, bounds=sequence.scene_bounds)
+states = [slam.process(sequence[i], initial_pose=sequence[i].gt_pose if i == 0 else None).state for i in range(4)]
+print(warmed, "torch._dynamo" in sys.modules, states)
+"""
+
+
+@pytest.mark.parametrize("profile, imported", [("feature_metric", False), ("hybrid", True)])
+def test_only_profiles_that_step_an_optimiser_load_torch_dynamo(small_room, profile, imported):
+    """torch.optim's first optimiser imports torch._dynamo (1.6 s and 70 MB here): a live
+    feature_metric tracker, which only scores its refined pose, neither warms it up at startup
+    nor loads it while tracking; hybrid warms it up, so its first frame does not pay it."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _OPTIMISER_PROBE, profile, str(small_room.root)],
+                         capture_output=True, text=True, check=True).stdout.split(maxsplit=2)
+    assert out[:2] == [str(imported), str(imported)]
+    assert "'ok'" in out[2] or "'weak'" in out[2]  # it tracked
+
+
 def test_reference_is_kept_while_it_supports_the_frames(room):
     """Frame-to-keyframe tracking: the warping reference stays while frames keep 70 % of its
     verified matches, then the newest frame that still did takes over; with a share of 1 every

@@ -71,6 +71,11 @@ def offset_motion(
     return scaled_motion(previous, before_previous, offset_s / step_s)
 
 
+def adam_steps(cfg: TrackingConfig) -> int:
+    """Adam steps per tracked frame: with ``keep_best`` the last iteration only scores its pose."""
+    return cfg.iterations - 1 if cfg.keep_best else cfg.iterations
+
+
 class Tracker:
     """Levenberg-Marquardt on the terms' residuals (where they offer them), then Adam on a pose
     update (axis-angle + translation) of the summed losses, keeping the lowest-loss pose."""
@@ -104,9 +109,11 @@ class Tracker:
         device = initial_pose.device
         rot = torch.zeros(3, device=device, requires_grad=True)
         trans = torch.zeros(3, device=device, requires_grad=True)
-        optimiser = torch.optim.Adam(
-            [{"params": [rot], "lr": self.cfg.lr_rotation}, {"params": [trans], "lr": self.cfg.lr_translation}]
-        )
+        optimiser = None  # none without a step: a scoring-only tracker never imports torch._dynamo
+        if adam_steps(self.cfg):
+            optimiser = torch.optim.Adam(
+                [{"params": [rot], "lr": self.cfg.lr_rotation}, {"params": [trans], "lr": self.cfg.lr_translation}]
+            )
         best_loss, best_pose, best_terms = float("inf"), initial_pose.clone(), {}
         last = self.cfg.iterations - 1
         for iteration in range(self.cfg.iterations):
