@@ -12,7 +12,8 @@ alignment), FAILED (the paper's rule: ATE above 30 cm), frame states, and the
 median milliseconds per frame of tracking (front-end included) and of the whole ``process``
 call (mapping included). Open3D's ``compute_rgbd_odometry`` (bench/peer_open3d.py) runs on the
 same associated frames with the interpreter given by ``--peer-python`` (open3d need not be in
-this environment). ``--pairs`` adds the relative-pose error on the real frame pairs.
+this environment). ``--pairs`` adds the relative-pose error on the real frame pairs (and Open3D's, with
+``--peer-python``).
 """
 
 from __future__ import annotations
@@ -22,10 +23,13 @@ import json
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from hero_slam_core.cli import build_config
 from hero_slam_core.datasets import open_dataset
@@ -72,24 +76,70 @@ def run_peer(python: str, path: Path, interval: int, max_frames: int | None) -> 
             "failures": row["failures"], "track_ms": row["ms_per_call_median"]}
 
 
-def relative_pose_errors(profiles: list[str]) -> dict:
-    """Relative-pose error (cm, degrees) of each profile on the real pairs (first frame at ground truth)."""
+def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Translation (cm) and rotation angle (degrees) of a^-1 b."""
+    error = np.linalg.inv(a) @ b
+    angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+    return 100 * float(np.linalg.norm(error[:3, 3])), float(angle)
+
+
+def peer_relative_pose(python: str, ref, cur) -> np.ndarray | None:
+    """Open3D's pose of ``cur`` in ``ref``'s camera, from the same (undistorted) frames: written as
+    a two-frame TUM-format folder for bench/peer_open3d.py, whose chain starts at the identity."""
+    with tempfile.TemporaryDirectory() as folder:
+        root = Path(folder)
+        (root / "rgb").mkdir()
+        (root / "depth").mkdir()
+        for index, frame in enumerate((ref, cur)):
+            colour = np.clip(frame.color * 255 + 0.5, 0, 255).astype(np.uint8)
+            cv2.imwrite(str(root / "rgb" / f"{index}.png"), cv2.cvtColor(colour, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(root / "depth" / f"{index}.png"), np.clip(frame.depth * 5000 + 0.5, 0, 65535).astype(np.uint16))
+        for kind in ("rgb", "depth"):
+            (root / f"{kind}.txt").write_text("".join(f"{i}.0 {kind}/{i}.png\n" for i in range(2)))
+        camera = ref.camera
+        (root / "semireal_meta.json").write_text(json.dumps({"intrinsics": {
+            "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "w": camera.width,
+            "h": camera.height, "depth_scale": 5000.0}}))
+        done = subprocess.run([python, str(HERE / "peer_open3d.py"), folder, "--json", "--traj-out",
+                               str(root / "peer.txt")], capture_output=True, text=True)
+        if done.returncode != 0:
+            print(f"  open3d peer failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+            return None
+        row = np.loadtxt(root / "peer.txt")[1]
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(row[4:8]).as_matrix()
+    pose[:3, 3] = row[1:4]
+    return pose
+
+
+def relative_pose_errors(profiles: list[str], peer_python: str | None = None) -> dict:
+    """Relative-pose error (cm, degrees) of each profile on the real pairs (first frame at ground
+    truth); with a peer interpreter also Open3D's, and how far each profile's pose is from Open3D's
+    (two independent estimates that agree, and both miss the ground truth, question the ground truth)."""
     sys.path.insert(0, str(HERE.parent / "test"))
     from realpairs import PAIR_IDS, load_pair
 
     out = {}
-    for profile in profiles:
-        for pair_id in PAIR_IDS:
-            ref, cur = load_pair(pair_id)
+    for pair_id in PAIR_IDS:
+        ref, cur = load_pair(pair_id)
+        truth = np.linalg.inv(ref.gt_pose) @ cur.gt_pose
+        peer = peer_relative_pose(peer_python, ref, cur) if peer_python else None
+        if peer is not None:
+            out[f"open3d/{pair_id}"] = pose_difference(truth, peer)
+            print(f"  pair {pair_id:12s} {'open3d':15s} {out[f'open3d/{pair_id}'][0]:6.2f} cm "
+                  f"{out[f'open3d/{pair_id}'][1]:5.2f} deg", flush=True)
+        for profile in profiles:
             cfg = build_config("tum", [], None, False, profile=profile)
             slam = Slam(cfg, ref.camera)
             slam.process(ref, initial_pose=ref.gt_pose)
-            pose = slam.process(cur).pose
-            error = np.linalg.inv(cur.gt_pose) @ pose
-            angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
-            out[f"{profile}/{pair_id}"] = (100 * float(np.linalg.norm(error[:3, 3])), float(angle))
-            print(f"  pair {pair_id:12s} {profile:15s} {out[f'{profile}/{pair_id}'][0]:6.2f} cm "
-                  f"{out[f'{profile}/{pair_id}'][1]:5.2f} deg", flush=True)
+            pose = np.linalg.inv(ref.gt_pose) @ slam.process(cur).pose
+            out[f"{profile}/{pair_id}"] = pose_difference(truth, pose)
+            line = f"  pair {pair_id:12s} {profile:15s} {out[f'{profile}/{pair_id}'][0]:6.2f} cm " \
+                   f"{out[f'{profile}/{pair_id}'][1]:5.2f} deg"
+            if peer is not None:
+                out[f"{profile}-vs-open3d/{pair_id}"] = pose_difference(peer, pose)
+                line += " (%.2f cm, %.2f deg from open3d's)" % out[f"{profile}-vs-open3d/{pair_id}"]
+            print(line, flush=True)
     return out
 
 
@@ -120,7 +170,7 @@ def main() -> None:
                       f"FAILED {'yes' if row['failed'] else 'no ':3s}  frames {row['frames']:4d}  "
                       f"track {row['track_ms']:7.1f} ms/frame  {row.get('states', '')}", flush=True)
     if args.pairs:
-        results["pairs"] = relative_pose_errors(args.profiles)
+        results["pairs"] = relative_pose_errors(args.profiles, args.peer_python)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
