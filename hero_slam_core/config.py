@@ -150,6 +150,9 @@ class WarpingConfig:
     kp: float = 1.0e-2  # L_fp: keypoint reprojection (Huber of the pixel distance)
     feat: float = 1.0  # L_fd: dense-descriptor consistency (L1)
     patch_sizes: list[int] = dataclasses.field(default_factory=lambda: [3])
+    # Pixels between neighbouring samples of every patch (the losses' and the refinement's): a
+    # 3x3 patch at stride 3 samples 9 pixels spread over 7x7, a wider plane for the same cost.
+    patch_stride: int = 1
     n_patches: int = 512  # centres: verified keypoints first, then the steepest pixel of each grid cell
     ssim_alpha: float = 0.85  # 1 = pure SSIM, below adds an L1 share (see losses.patch_dissimilarity)
     huber_px: float = 2.0
@@ -305,6 +308,8 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
         raise ConfigError(f"{where}: warping.patch_sizes must be odd sizes >= 3, got {config.warping.patch_sizes}")
     if config.warping.gn_patch_size < 3 or config.warping.gn_patch_size % 2 == 0:
         raise ConfigError(f"{where}: warping.gn_patch_size must be an odd size >= 3, got {config.warping.gn_patch_size}")
+    if config.warping.patch_stride < 1:
+        raise ConfigError(f"{where}: warping.patch_stride must be >= 1 pixel, got {config.warping.patch_stride}")
     if config.warping.gn_patches < 1 or config.warping.n_patches < 1:
         raise ConfigError(f"{where}: warping.n_patches and warping.gn_patches must be >= 1, got "
                           f"{config.warping.n_patches} and {config.warping.gn_patches}")

@@ -27,6 +27,7 @@ from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
     PinholeCamera,
     pose_from_params,
+    project,
     se3_exp,
     update_pose,
 )
@@ -196,6 +197,21 @@ def test_plane_induced_homography_is_exact_on_planar_walls():
     assert float(at_truth["w_rgb"]) < 0.01
     assert float(away["w_depth"]) > 5 * float(at_truth["w_depth"])
     assert float(away["w_rgb"]) > 3 * float(at_truth["w_rgb"])
+
+
+def test_patch_stride_spreads_the_samples_and_keeps_the_homography_exact():
+    """A 3x3 patch at stride 3 samples the reference pixels 3 apart (spanning 7x7) around its
+    centre, and on planar walls it still matches exactly at the true pose."""
+    term, cur = room_patch_term(WarpingConfig(losses=["rgb", "depth"], patch_sizes=[3], patch_stride=3))
+    patch = term._patches[0]
+    u, v, _ = project(cur.camera, patch["plane_points"])  # reference pixels of the samples
+    offsets = torch.stack([u - u[:, 4:5], v - v[:, 4:5]], dim=-1)  # sample 4 is the centre
+    expected = torch.tensor([[du, dv] for dv in (-3.0, 0.0, 3.0) for du in (-3.0, 0.0, 3.0)])
+    assert torch.allclose(offsets, expected.expand_as(offsets), atol=1e-3)
+    at_truth = term.losses(CUR_POSE)
+    away = term.losses(update_pose(CUR_POSE, torch.tensor([0.0, 0.01, 0.0]), torch.tensor([0.02, 0.0, 0.0])))
+    assert float(at_truth["w_depth"]) < 1e-4 and float(at_truth["w_rgb"]) < 0.01
+    assert float(away["w_depth"]) > 5 * float(at_truth["w_depth"])
 
 
 def test_occluded_patches_are_masked_out():

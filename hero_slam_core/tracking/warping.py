@@ -194,11 +194,13 @@ class WarpingTerm(TrackingTerm):
     def _prepare_patches(
         self, ref: DeviceFrame, corr, count: int, sizes: list[int], depth_motion: torch.Tensor | None = None,
     ) -> list[dict[str, torch.Tensor]]:
-        """``count`` patches of each size around the same centres, lifted onto their depth
-        planes; none with too few usable centres. With the reference's ``depth_motion`` the
-        planes and measured points, lifted in its depth camera, are moved into its colour camera
-        (whose pose the reference's is), and the plane points are those on the colour pixels' rays."""
-        u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 + self.cfg.normal_step + 1)
+        """``count`` patches of each size (samples ``patch_stride`` pixels apart) around the same
+        centres, lifted onto their depth planes; none with too few usable centres. With the
+        reference's ``depth_motion`` the planes and measured points, lifted in its depth camera,
+        are moved into its colour camera (whose pose the reference's is), and the plane points
+        are those on the colour pixels' rays."""
+        stride = self.cfg.patch_stride
+        u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 * stride + self.cfg.normal_step + 1)
         normal, ok = depth_normals(ref, u, v, self.cfg.normal_step)
         centre_z = ref.depth[v, u]
         centre_dir = pixel_directions(ref.camera, u.float(), v.float())
@@ -214,7 +216,7 @@ class WarpingTerm(TrackingTerm):
             plane_d = plane_d + normal @ translation
         patches = []
         for size in sizes:
-            r = torch.arange(size, device=u.device) - size // 2
+            r = (torch.arange(size, device=u.device) - size // 2) * stride
             dv, du = torch.meshgrid(r, r, indexing="ij")
             pu, pv = u[:, None] + du.reshape(-1), v[:, None] + dv.reshape(-1)  # (N, P)
             dirs = pixel_directions(ref.camera, pu.float(), pv.float())  # (N, P, 3)
