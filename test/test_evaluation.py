@@ -366,7 +366,9 @@ def test_visible_mask_is_fast_for_200k_points():
     depths = [np.full((480, 640), 1.0)] * 100
     start = time.perf_counter()
     seen = visible_mask(points, poses, CAMERA, depths)
-    assert time.perf_counter() - start < 5.0
+    # A guard against a per-point evaluation (its frame transforms alone take ~50 s here), not a
+    # timing figure: the vectorised mask takes 1-2 s, 7.7 s once with four jobs on the two cores.
+    assert time.perf_counter() - start < 20.0
     # Cross-check a sample against a per-point, per-frame evaluation.
     for i in rng.choice(len(points), 300, replace=False):
         local = [(pose[:3, :3].T @ (points[i] - pose[:3, 3])) for pose in poses]
