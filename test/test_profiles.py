@@ -2,6 +2,8 @@
 choices, the CLI's configuration stack and flags, and what each profile builds in Slam."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -255,9 +257,6 @@ def test_only_profiles_that_step_an_optimiser_load_torch_dynamo(small_room, prof
     """torch.optim's first optimiser imports torch._dynamo (1.6 s and 70 MB here): a live
     feature_metric tracker, which only scores its refined pose, neither warms it up at startup
     nor loads it while tracking; hybrid warms it up, so its first frame does not pay it."""
-    import subprocess
-    import sys
-
     out = subprocess.run([sys.executable, "-c", _OPTIMISER_PROBE, profile, str(small_room.root)],
                          capture_output=True, text=True, check=True).stdout.split(maxsplit=2)
     assert out[:2] == [str(imported), str(imported)]
