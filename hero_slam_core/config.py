@@ -100,6 +100,12 @@ class TrackingConfig:
     # Feature evidence (profiles with warping losses): verified inliers below which a frame is
     # weak; without any verified pose a feature_metric frame is lost when its loss is high.
     weak_inliers: int = 30
+    # Verified inliers crowded into one spot of the image let PnP trade translation for rotation:
+    # a frame whose inliers spread less than this share of an evenly covered image's spread
+    # (sqrt of the determinant of their pixel covariance, against width * height / 12) is at
+    # best weak, so the newest frames and keyframes are tried. 0.025 at 640x480 is a cluster
+    # about 25 pixels across; measured wrong poses had 0.013-0.014, right ones 0.038 and up.
+    min_inlier_spread: float = 0.025
     # Relocalisation after a lost frame: recent keyframes tried, inliers a match needs.
     relocalisation_keyframes: int = 10
     relocalisation_min_inliers: int = 30
@@ -316,6 +322,9 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
     if config.tracking.gauss_newton_iterations < 0:
         raise ConfigError(f"{where}: tracking.gauss_newton_iterations must be >= 0, got "
                           f"{config.tracking.gauss_newton_iterations}")
+    if not 0 <= config.tracking.min_inlier_spread <= 1:
+        raise ConfigError(f"{where}: tracking.min_inlier_spread must be in [0, 1] (a share of an evenly "
+                          f"covered image's spread; 0 = off), got {config.tracking.min_inlier_spread}")
     if not 0 < config.tracking.reference_keep_inliers <= 1:
         raise ConfigError(f"{where}: tracking.reference_keep_inliers must be in (0, 1] (1 = frame to frame), got "
                           f"{config.tracking.reference_keep_inliers}")

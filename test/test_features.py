@@ -24,6 +24,7 @@ from hero_slam_core.features.orb import (
     normalised_patch_descriptors,
 )
 from hero_slam_core.features.verification import (
+    Correspondences,
     keypoint_depths,
     reprojection_errors,
     verify_matches,
@@ -445,6 +446,28 @@ def test_verify_counts_the_inliers_of_the_refined_pose_not_of_the_ransac_consens
     assert metres < 0.04 and degrees < 1.0  # biased by the 4 px offsets (the motion: 10 cm)
     # The refined count is what min_inliers tests: 50 consistent matches do not pass 51.
     assert not verify_matches(ref, coarse, matches, depth, FR3, min_inliers=51).verified
+
+
+def _correspondences_at(pixels: np.ndarray) -> Correspondences:
+    n = len(pixels)
+    return Correspondences(
+        ref_pixels=pixels.astype(np.float32), cur_pixels=pixels.astype(np.float32),
+        ref_points=np.ones((n, 3), np.float32), inliers=np.ones(n, bool), relative=np.eye(4),
+        ref_indices=np.arange(n), cur_indices=np.arange(n), cur_sigmas=np.ones(n, np.float32),
+    )
+
+
+def test_inlier_spread_tells_a_crowded_cluster_from_a_covered_image():
+    """sqrt(det) of the inliers' pixel covariance: an even 640x480 grid gives about
+    640 * 480 / 12 = 25 600 px^2, a 20x20 px cluster about 400 / 12 = 33; outliers do not count."""
+    grid = np.stack(np.meshgrid(np.arange(0.0, 640, 10), np.arange(0.0, 480, 10)), -1).reshape(-1, 2)
+    assert _correspondences_at(grid).inlier_spread == pytest.approx(640 * 480 / 12, rel=0.01)
+    cluster = np.stack(np.meshgrid(np.arange(300.0, 320), np.arange(200.0, 220)), -1).reshape(-1, 2)
+    assert _correspondences_at(cluster).inlier_spread == pytest.approx(400 / 12, rel=0.02)
+    mixed = _correspondences_at(np.concatenate([cluster, grid]))
+    mixed.inliers[len(cluster):] = False  # the grid points are outliers
+    assert mixed.inlier_spread == pytest.approx(400 / 12, rel=0.02)
+    assert _correspondences_at(cluster[:2]).inlier_spread == 0.0
 
 
 def test_verify_with_no_matches():

@@ -128,3 +128,5 @@ def test_quality_states_from_loss_ratio():
     assert quality.assess(1.0, 0.1)[0] == "weak"
     assert quality.assess(float("nan"), 0.9) == ("lost", 0.0)
     assert quality.assess(1.0, 0.9)[1] == pytest.approx(1.0)
+    assert quality.assess(1.0, 0.9, inliers=200, clustered=True)[0] == "weak"  # crowded inliers: at best weak
+    assert quality.assess(1.0, 0.9, inliers=200)[0] == "ok"

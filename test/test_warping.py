@@ -298,6 +298,20 @@ def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
     assert result.state == "ok"
 
 
+def test_a_verified_pose_from_crowded_inliers_is_at_best_weak():
+    """The tracker caps a frame at weak when its verified inliers crowd into one spot
+    (tracking.min_inlier_spread): here the real pair's spread is set just above the bound."""
+    frame, context, _ = warping_context("tum_case_2")
+    share = context.correspondences.inlier_spread / (frame.camera.width * frame.camera.height / 12)
+    assert share > 0.2  # a real pair's inliers cover the image
+    verified = context.reference_pose @ torch.as_tensor(
+        np.linalg.inv(context.correspondences.relative), dtype=torch.float32)
+    for bound, state in ((share * 0.9, "ok"), (share * 1.1, "weak")):
+        cfg = TrackingConfig(iterations=1, gauss_newton_iterations=2, min_inlier_spread=bound)
+        result = Tracker(cfg, [WarpingTerm(WarpingConfig())], threading.Lock()).track(frame, [verified], context)
+        assert result.state == state, (bound, result.state)
+
+
 def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     """Rows that constrain no direction (a zero Jacobian) or a non-finite system end the
     refinement at the start pose instead of raising or returning NaN."""

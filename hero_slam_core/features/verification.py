@@ -45,6 +45,15 @@ class Correspondences:
     def verified(self) -> bool:
         return self.relative is not None
 
+    @property
+    def inlier_spread(self) -> float:
+        """sqrt(det) of the covariance of the inliers' current-image pixels (px^2): near 0 when
+        they crowd into one spot, about 25 000 when they cover a 640x480 image evenly."""
+        pixels = self.cur_pixels[self.inliers].astype(np.float64)
+        if len(pixels) < 3:
+            return 0.0
+        return float(np.sqrt(max(np.linalg.det(np.cov(pixels.T)), 0.0)))
+
 
 def keypoint_depths(pixels: np.ndarray, depth: np.ndarray, max_jump: float = 0.05) -> np.ndarray:
     """Depth at each keypoint's nearest pixel, 0 where missing or on a depth discontinuity.

@@ -26,14 +26,16 @@ class TrackingQuality:
         self.history.clear()
 
     def assess(
-        self, loss: float, valid_fraction: float, inliers: int | None = None, features_only: bool = False
+        self, loss: float, valid_fraction: float, inliers: int | None = None, features_only: bool = False,
+        clustered: bool = False,
     ) -> tuple[str, float]:
         """State and a score in [0, 1] from the loss ratio and, with features, the inlier count.
 
         ``inliers`` is None when no feature verification ran (rendering profile); 0 when it
         ran and failed. With ``features_only`` (no field to fall back on) a failed
         verification means lost: the loss then lacks its keypoint terms, so its ratio to
-        the history says nothing.
+        the history says nothing. ``clustered`` (verified inliers crowded into one spot, see
+        ``tracking.min_inlier_spread``) caps the state at weak, like too little valid depth.
         """
         if loss != loss or loss == float("inf"):
             return "lost", 0.0
@@ -50,7 +52,7 @@ class TrackingQuality:
             if features_only and inliers == 0:
                 return "lost", quality
             state = "weak"
-        if valid_fraction < self.cfg.min_valid_fraction:
+        if valid_fraction < self.cfg.min_valid_fraction or clustered:
             state = "weak"
         if state == "ok":
             self.history.append(loss)

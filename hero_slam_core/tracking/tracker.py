@@ -138,8 +138,11 @@ class Tracker:
                 best_pose = update_pose(initial_pose, rot, trans)
         corr = context.correspondences
         inliers = corr.n_inliers if corr is not None else None
+        even = frame.camera.width * frame.camera.height / 12  # the spread of an evenly covered image
+        clustered = corr is not None and corr.verified and corr.inlier_spread < self.cfg.min_inlier_spread * even
         state, quality = self.quality.assess(
-            best_loss, frame.valid_fraction, inliers, features_only=self.cfg.profile == "feature_metric"
+            best_loss, frame.valid_fraction, inliers, features_only=self.cfg.profile == "feature_metric",
+            clustered=clustered,
         )
         return TrackingResult(
             pose=orthonormalise(best_pose), loss=best_loss, state=state, quality=quality, terms=best_terms,
