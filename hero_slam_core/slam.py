@@ -69,11 +69,17 @@ def resolve_device(name: str) -> torch.device:
         raise ConfigError(f"unknown device '{name}' (use auto, cpu or cuda)") from None
 
 
+def uses_field(cfg: SlamConfig) -> bool:
+    """Whether a Slam with this configuration builds the neural field (and maps into it): every
+    profile but feature_metric."""
+    return cfg.tracking.profile != "feature_metric"
+
+
 def warm_up_torch(cfg: SlamConfig) -> None:
     """torch.optim's first optimiser imports torch._dynamo (1.6 s, 70 MB here): a node calls
     this at startup so that its first frame does not pay it (and drop a second of camera
     frames). Nothing to do where no optimiser will run (feature_metric only scores its pose)."""
-    if cfg.tracking.profile != "feature_metric" or adam_steps(cfg.tracking):
+    if uses_field(cfg) or adam_steps(cfg.tracking):
         torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
@@ -129,7 +135,7 @@ class Slam:
         self.bounds = bounds if bounds is not None else configured_bounds(cfg.scene.bounds)
         self.extra_terms = list(extra_terms or [])
         profile = cfg.tracking.profile
-        self.uses_field = profile != "feature_metric"
+        self.uses_field = uses_field(cfg)
         # Built here so that a missing weight file is reported before any frame arrives.
         self.association = (
             FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed)
