@@ -159,6 +159,9 @@ class WarpingConfig:
     # Pixels between neighbouring samples of every patch (the losses' and the refinement's): a
     # 3x3 patch at stride 3 samples 9 pixels spread over 7x7, a wider plane for the same cost.
     patch_stride: int = 1
+    # Gaussian sigma (pixels) of a low-pass on the grey level before its slopes and samples are
+    # taken: samples ``patch_stride`` pixels apart alias finer texture (0 = none).
+    grey_blur_px: float = 0.0
     n_patches: int = 512  # centres: verified keypoints first, then the steepest pixel of each grid cell
     ssim_alpha: float = 0.85  # 1 = pure SSIM, below adds an L1 share (see losses.patch_dissimilarity)
     huber_px: float = 2.0
@@ -316,6 +319,9 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
         raise ConfigError(f"{where}: warping.gn_patch_size must be an odd size >= 3, got {config.warping.gn_patch_size}")
     if config.warping.patch_stride < 1:
         raise ConfigError(f"{where}: warping.patch_stride must be >= 1 pixel, got {config.warping.patch_stride}")
+    if not 0 <= config.warping.grey_blur_px <= 10:
+        raise ConfigError(f"{where}: warping.grey_blur_px must be in [0, 10] pixels (0 = no blur), got "
+                          f"{config.warping.grey_blur_px}")
     if config.warping.gn_patches < 1 or config.warping.n_patches < 1:
         raise ConfigError(f"{where}: warping.n_patches and warping.gn_patches must be >= 1, got "
                           f"{config.warping.n_patches} and {config.warping.gn_patches}")

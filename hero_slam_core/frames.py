@@ -25,11 +25,14 @@ class DeviceFrame:
     camera: PinholeCamera
     known_valid_fraction: float | None = None  # when the caller has counted already
     depth_offset: float = 0.0  # seconds from the colour image to the depth image (Frame's)
+    grey_blur_px: float = 0.0  # Gaussian sigma on the grey level of intensity_with_gradients
     _intensity: torch.Tensor | None = field(default=None, init=False, repr=False)
     _depth_samples: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     @classmethod
-    def from_frame(cls, frame: Frame, device: torch.device, valid_fraction: float | None = None) -> DeviceFrame:
+    def from_frame(
+        cls, frame: Frame, device: torch.device, valid_fraction: float | None = None, grey_blur_px: float = 0.0,
+    ) -> DeviceFrame:
         return cls(
             index=frame.index,
             timestamp=frame.timestamp,
@@ -38,12 +41,13 @@ class DeviceFrame:
             camera=frame.camera,
             known_valid_fraction=valid_fraction,
             depth_offset=frame.depth_offset,
+            grey_blur_px=grey_blur_px,
         )
 
     @property
     def intensity_with_gradients(self) -> torch.Tensor:
-        """(3, H, W) planes: grey level and its central-difference derivatives in u and v,
-        computed once.
+        """(3, H, W) planes: grey level (low-passed by ``grey_blur_px`` when set) and its
+        central-difference derivatives in u and v, computed once.
 
         Photometric alignment samples all three at sub-pixel positions with one bilinear lookup;
         sampled central differences vary smoothly, where the bilinear interpolant's own slope
@@ -53,6 +57,8 @@ class DeviceFrame:
         if self._intensity is None:
             planes = np.empty((3, *self.color.shape[:2]), np.float32)
             cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY, dst=planes[0])
+            if self.grey_blur_px > 0:
+                cv2.GaussianBlur(planes[0], (0, 0), self.grey_blur_px, dst=planes[0], borderType=cv2.BORDER_REPLICATE)
             for plane, kernel in ((planes[1], _CENTRAL_DIFFERENCE), (planes[2], _CENTRAL_DIFFERENCE.T)):
                 cv2.filter2D(planes[0], -1, kernel, dst=plane, borderType=cv2.BORDER_REPLICATE)
             self._intensity = torch.from_numpy(planes).to(self.color.device)

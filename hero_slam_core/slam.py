@@ -245,7 +245,9 @@ class Slam:
         if valid < _MIN_VALID_DEPTH or not finite:
             reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"
             return PreparedFrame(frame, None, None, skip_reason=reason)
-        device_frame = DeviceFrame.from_frame(frame, self.device, valid_fraction=valid)
+        device_frame = DeviceFrame.from_frame(
+            frame, self.device, valid_fraction=valid, grey_blur_px=self.cfg.warping.grey_blur_px
+        )
         features = None
         if self.association is not None:
             features = self.association.detect(frame.color)

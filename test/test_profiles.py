@@ -85,6 +85,7 @@ def test_feature_metric_profile_overrides_the_cpu_budget_it_stacks_on():
     ("warping:\n  gn_huber: -1.0\n", "warping.gn_huber"),
     ("warping:\n  gn_patch_size: 4\n", "warping.gn_patch_size must be an odd size >= 3"),
     ("warping:\n  patch_stride: 0\n", "warping.patch_stride must be >= 1"),
+    ("warping:\n  grey_blur_px: -0.5\n", "warping.grey_blur_px must be in [0, 10]"),
     ("tracking:\n  min_inlier_spread: -1.0\n", "tracking.min_inlier_spread must be in [0, 1]"),
     ("tracking:\n  min_inlier_spread: 2.0\n", "tracking.min_inlier_spread must be in [0, 1]"),
     ("warping:\n  gn_patches: 0\n", "warping.gn_patches must be >= 1"),

@@ -214,6 +214,26 @@ def test_patch_stride_spreads_the_samples_and_keeps_the_homography_exact():
     assert float(away["w_depth"]) > 5 * float(at_truth["w_depth"])
 
 
+def test_grey_blur_low_passes_the_grey_level_its_slopes_are_taken_from():
+    """With ``grey_blur_px`` a one-pixel dot becomes a Gaussian of that sigma (its second moment
+    is sigma squared, its sum kept), and the slope planes are the blurred level's central
+    differences: samples a stride apart see the texture's low band, not its aliases."""
+    h, w, sigma = 41, 41, 1.2
+    color = np.zeros((h, w, 3), np.float32)
+    color[20, 20] = 1.0
+    frame = Frame(0, 0.0, color, np.ones((h, w), np.float32), PinholeCamera(40.0, 40.0, 20.0, 20.0, w, h))
+    sharp = DeviceFrame.from_frame(frame, torch.device("cpu")).intensity_with_gradients
+    planes = DeviceFrame.from_frame(frame, torch.device("cpu"), grey_blur_px=sigma).intensity_with_gradients
+    grey = planes[0].numpy().astype(np.float64)
+    assert grey.sum() == pytest.approx(sharp[0].numpy().sum(), rel=1e-4)
+    offsets = np.arange(w) - 20.0
+    second_moment = float((grey.sum(0) * offsets**2).sum() / grey.sum())
+    assert second_moment == pytest.approx(sigma**2, rel=0.05)
+    assert float(grey.max()) < 0.2 * float(sharp[0].max())
+    assert np.allclose(planes[1, :, 1:-1].numpy(), (grey[:, 2:] - grey[:, :-2]) / 2, atol=1e-6)
+    assert np.allclose(planes[2, 1:-1].numpy(), (grey[2:] - grey[:-2]) / 2, atol=1e-6)
+
+
 def test_occluded_patches_are_masked_out():
     """Half the current view hidden behind a near board: with the occlusion test the loss at the
     true pose stays near its clean value; with the test disabled the hidden patches count."""

@@ -19,3 +19,10 @@ warping:
   n_patches: 256
   gn_patches: 256
   gn_patch_size: 3
+  # Samples 2 pixels apart (each 3x3 patch spans 5x5) on a grey level low-passed at 0.7 px
+  # against the aliasing of that spacing: over 33 semireal cells (9 dev, 6 fast-motion, 18 in
+  # six other rooms, two of them generated after the choice) lower ATE in 24, higher in 7
+  # (geometric mean of the ratios 0.85; dev-fr2desk every 5th frame 0.121 -> 0.095 cm), for
+  # one blur of the grey image per frame; the README has the figures.
+  patch_stride: 2
+  grey_blur_px: 0.7
