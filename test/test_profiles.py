@@ -307,6 +307,17 @@ def test_only_the_reference_keeps_its_lookup_planes(room):
     assert released.frame.intensity_with_gradients.shape == (3, *released.frame.depth.shape)
 
 
+def test_frames_carry_their_profiles_grey_blur(room):
+    """The blur a profile configures reaches the frames Slam tracks: feature_metric's references
+    and frames sample a low-passed grey level, hybrid's the sharp one."""
+    blurred = Slam(profile_config("feature_metric"), room.camera).prepare(room[1]).device_frame
+    sharp = Slam(profile_config("hybrid"), room.camera).prepare(room[1]).device_frame
+    assert blurred.grey_blur_px == 0.7 and sharp.grey_blur_px == 0.0
+    grey, plain = blurred.intensity_with_gradients[0], sharp.intensity_with_gradients[0]
+    assert float((grey - plain).abs().max()) > 0.01  # the room's texture edges are softened
+    assert float(grey.mean()) == pytest.approx(float(plain.mean()), abs=1e-3)
+
+
 def test_rendering_profile_builds_no_front_end(small_room):
     slam, results, tracked = run_slam(profile_config("rendering", quick=True), small_room, frames=3)
     assert slam.association is None and slam.relocaliser is None
