@@ -301,6 +301,12 @@ TRACKING_PROFILES = ("hybrid", "feature_metric", "rendering")
 FRONT_ENDS = ("orb", "superpoint_lightglue")
 
 
+def uses_field(tracking: TrackingConfig) -> bool:
+    """Whether a Slam tracking with this profile builds the neural field (and maps into it):
+    every profile but feature_metric, whose tracker then has no field to fall back on."""
+    return tracking.profile != "feature_metric"
+
+
 def check_choices(config: SlamConfig, where: str = "config") -> None:
     """Values that are well-typed but not among the allowed choices are errors too."""
     if config.tracking.profile not in TRACKING_PROFILES:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .config import SlamConfig
+from .config import SlamConfig, uses_field
 from .datasets.base import Frame
 from .errors import ConfigError
 from .features import make_front_end
@@ -69,17 +69,11 @@ def resolve_device(name: str) -> torch.device:
         raise ConfigError(f"unknown device '{name}' (use auto, cpu or cuda)") from None
 
 
-def uses_field(cfg: SlamConfig) -> bool:
-    """Whether a Slam with this configuration builds the neural field (and maps into it): every
-    profile but feature_metric."""
-    return cfg.tracking.profile != "feature_metric"
-
-
 def warm_up_torch(cfg: SlamConfig) -> None:
     """torch.optim's first optimiser imports torch._dynamo (1.6 s, 70 MB here): a node calls
     this at startup so that its first frame does not pay it (and drop a second of camera
     frames). Nothing to do where no optimiser will run (feature_metric only scores its pose)."""
-    if uses_field(cfg) or adam_steps(cfg.tracking):
+    if uses_field(cfg.tracking) or adam_steps(cfg.tracking):
         torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
@@ -135,7 +129,7 @@ class Slam:
         self.bounds = bounds if bounds is not None else configured_bounds(cfg.scene.bounds)
         self.extra_terms = list(extra_terms or [])
         profile = cfg.tracking.profile
-        self.uses_field = uses_field(cfg)
+        self.uses_field = uses_field(cfg.tracking)
         # Built here so that a missing weight file is reported before any frame arrives.
         self.association = (
             FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed)

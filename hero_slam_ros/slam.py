@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import sys
 
+from hero_slam_core.config import uses_field
+
 from .mapper import MAP_OUTPUT_SPECS, MapperNode
 from .runtime import run_nodes
 from .tracker import TrackerNode, tracker_specs
@@ -54,7 +56,7 @@ class SlamNodes:
         except BaseException:
             self.tracker.destroy_node()
             raise
-        if self.tracker.cfg.tracking.profile == "feature_metric":
+        if not uses_field(self.tracker.cfg.tracking):
             self.mapper.get_logger().warning(
                 "profile feature_metric builds no field: mesh and cloud stay empty (map_to_odom is identity)")
 

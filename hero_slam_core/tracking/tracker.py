@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..config import TrackingConfig
+from ..config import TrackingConfig, uses_field
 from ..frames import DeviceFrame
 from ..geometry import invert_pose, orthonormalise, se3_exp, se3_log, update_pose
 from .gauss_newton import Linearisation, refine_pose
@@ -141,7 +141,7 @@ class Tracker:
         even = frame.camera.width * frame.camera.height / 12  # the spread of an evenly covered image
         clustered = corr is not None and corr.verified and corr.inlier_spread < self.cfg.min_inlier_spread * even
         state, quality = self.quality.assess(
-            best_loss, frame.valid_fraction, inliers, features_only=self.cfg.profile == "feature_metric",
+            best_loss, frame.valid_fraction, inliers, features_only=not uses_field(self.cfg),
             clustered=clustered,
         )
         return TrackingResult(
