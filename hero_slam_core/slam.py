@@ -33,6 +33,7 @@ from .mapping.bounds import configured_bounds
 from .mapping.export import MeshSource, keyframe_cloud
 from .mapping.map_builder import initialise_map, map_mesh
 from .mapping.mapper import Mapper
+from .parallel import in_background
 from .tracking.correspondence import (
     Association,
     FeatureAssociation,
@@ -244,9 +245,12 @@ class Slam:
         )
         features = None
         if self.association is not None:
+            lookups = None
+            if {"rgb", "depth"} & set(self.cfg.warping.losses):  # the patch residuals' sampling planes,
+                lookups = in_background(device_frame.compute_lookups)  # on another core meanwhile
             features = self.association.detect(frame.color)
-            if {"rgb", "depth"} & set(self.cfg.warping.losses):
-                device_frame.compute_lookups()  # the patch residuals' sampling planes
+            if lookups is not None:
+                lookups.result()
         return PreparedFrame(frame, device_frame, features, prepare_ms=1000 * (time.perf_counter() - start))
 
     def process(self, frame: Frame | PreparedFrame, initial_pose: np.ndarray | None = None) -> FrameResult:

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..parallel import in_background
 from .base import DenseDescriptors, FrameFeatures, FrontEnd, to_gray_uint8
 
 
@@ -72,6 +73,8 @@ class OrbFrontEnd(FrontEnd):
 
     def detect(self, color: np.ndarray) -> FrameFeatures:
         gray = to_gray_uint8(color)
+        # The dense descriptors need only the grey image: a second core computes them meanwhile.
+        dense = in_background(normalised_patch_descriptors, gray, self.dense_stride, self.device)
         keypoints, descriptors = self.orb.detectAndCompute(gray, None)
         h, w = gray.shape
         if descriptors is None:
@@ -81,7 +84,7 @@ class OrbFrontEnd(FrontEnd):
             descriptors=descriptors,
             scores=np.array([k.response for k in keypoints], dtype=np.float32),
             image_size=(w, h),
-            dense=normalised_patch_descriptors(gray, self.dense_stride, self.device),
+            dense=dense.result(),
             sigmas=np.array([self.scale_factor**k.octave for k in keypoints], dtype=np.float32),
         )
 

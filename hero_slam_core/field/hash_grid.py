@@ -10,9 +10,7 @@ runs a fused, all-levels-at-once path with a hand-written backward; the plain pe
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import numpy as np
@@ -21,6 +19,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from ..errors import ConfigError
+from ..parallel import shared_pool
 
 # tcnn's "coherent prime hash" constants (the x prime is 1).
 HASH_PRIMES = (1, 2654435761, 805459861)
@@ -219,8 +218,6 @@ def _corner_weights(axis_w: torch.Tensor) -> torch.Tensor:
 # index_select on a 1-D tensor and bincount run on one core; below this many elements a
 # thread hand-off costs more than it saves.
 _PARALLEL_MIN = 1 << 16
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-_POOLS_LOCK = threading.Lock()
 
 
 def _run_parallel(jobs: list[Callable[[], None]], numel: int) -> None:
@@ -230,10 +227,7 @@ def _run_parallel(jobs: list[Callable[[], None]], numel: int) -> None:
         for job in jobs:
             job()
         return
-    with _POOLS_LOCK:  # tracking and a background mapper may encode at the same time
-        pool = _POOLS.get(workers)
-        if pool is None:
-            pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="hash-grid")
+    pool = shared_pool(workers)
     for future in [pool.submit(job) for job in jobs]:
         future.result()
 

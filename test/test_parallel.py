@@ -1,0 +1,46 @@
+"""The shared worker threads that let a frame's independent steps use a second core."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from hero_slam_core.features.base import to_gray_uint8
+from hero_slam_core.features.orb import OrbFrontEnd, normalised_patch_descriptors
+from hero_slam_core.parallel import in_background, shared_pool
+
+
+def test_background_job_runs_beside_the_caller():
+    """The job waits for an event only the caller sets: run in line it would time out (False)."""
+    started = threading.Event()
+    go = threading.Event()
+
+    def job() -> tuple[bool, int]:
+        started.set()
+        return go.wait(5.0), threading.get_ident()
+
+    future = in_background(job)
+    assert started.wait(5.0)
+    go.set()
+    released, ident = future.result(timeout=5.0)
+    assert released and ident != threading.get_ident()
+
+
+def test_background_errors_reach_the_caller():
+    future = in_background(int, "not a number")
+    with pytest.raises(ValueError, match="not a number"):
+        future.result(timeout=5.0)
+
+
+def test_pools_are_shared_by_size():
+    assert shared_pool(2) is shared_pool(2)
+    assert shared_pool(3) is not shared_pool(2)
+
+
+def test_orb_dense_descriptors_from_the_background_equal_the_direct_ones():
+    rng = np.random.default_rng(3)
+    color = rng.random((120, 160, 3)).astype(np.float32)
+    front_end = OrbFrontEnd(max_keypoints=200)
+    features = front_end.detect(color)
+    direct = normalised_patch_descriptors(to_gray_uint8(color), front_end.dense_stride, front_end.device)
+    assert np.array_equal(features.dense.values.numpy(), direct.values.numpy())
