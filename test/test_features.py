@@ -145,13 +145,16 @@ def test_mutual_ratio_without_matches_is_an_empty_pair_array():
 
 
 def test_orb_matching_agrees_with_opencv_brute_force_knn():
-    """The array matcher keeps exactly the mutual ratio-test pairs OpenCV's BFMatcher finds."""
+    """The array matcher keeps exactly the mutual ratio-test pairs OpenCV's BFMatcher finds
+    (its backward search runs only from the candidates the forward ratio test passed)."""
     rng = np.random.default_rng(3)
     first = rng.integers(0, 256, (300, 32), dtype=np.uint8)
     second = first[rng.permutation(300)[:250]].copy()
     flips = rng.integers(0, 32, (250, 3))
     for row, cols in enumerate(flips):  # a few bits of noise on each copied descriptor
         second[row, cols] ^= np.uint8(1 << int(row % 8))
+    # Unrelated descriptors too: b's that no a picks are left out of the backward search.
+    second = np.concatenate([rng.integers(0, 256, (150, 32), dtype=np.uint8), second])
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     forward = matcher.knnMatch(first, second, k=2)
     best_back = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(second, first, k=1)}

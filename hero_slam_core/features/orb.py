@@ -94,6 +94,12 @@ class OrbFrontEnd(FrontEnd):
         # Brute-force Hamming nearest neighbours as arrays (no per-match Python objects).
         distances, nearest = cv2.batchDistance(first.descriptors, second.descriptors, cv2.CV_32S,
                                                normType=cv2.NORM_HAMMING, K=2)
-        _, backward = cv2.batchDistance(second.descriptors, first.descriptors, cv2.CV_32S,
-                                        normType=cv2.NORM_HAMMING, K=1)
-        return mutual_ratio_matches(distances, nearest, backward[:, 0], self.ratio)
+        # Only a b that is some a's nearest and passes the ratio test can be in a mutual pair:
+        # the backward search runs from those alone (often under half of them).
+        passing = np.unique(nearest[distances[:, 0] <= self.ratio * distances[:, 1], 0])
+        backward = np.full(len(second), -1, dtype=np.int64)
+        if len(passing):
+            _, nearest_back = cv2.batchDistance(second.descriptors[passing], first.descriptors, cv2.CV_32S,
+                                                normType=cv2.NORM_HAMMING, K=1)
+            backward[passing] = nearest_back[:, 0]
+        return mutual_ratio_matches(distances, nearest, backward, self.ratio)
