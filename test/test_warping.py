@@ -302,6 +302,26 @@ def test_levenberg_marquardt_converges_on_exact_frames():
     assert term.linearise(refined).cost() < term.linearise(start).cost()
 
 
+def test_cost_only_linearisation_has_the_same_residuals_and_ends_the_refinement():
+    """Without the Jacobian the rows are the same (so is their cost), and the refinement asks
+    for it everywhere except at its last trial pose, which is judged by its cost alone."""
+    frame, context, truth = warping_context("tum_case_2")
+    term = WarpingTerm(WarpingConfig(losses=["rgb", "depth", "kp"]))
+    assert term.prepare(frame, context)
+    pose = perturbed(truth, 0.1)
+    full, cost_only = term.linearise(pose), term.linearise(pose, jacobian=False)
+    assert cost_only.jacobian is None and full.jacobian.shape == (len(full.residuals), 6)
+    assert torch.equal(full.residuals, cost_only.residuals) and torch.equal(full.mask, cost_only.mask)
+    asked = []
+
+    def recording(candidate, jacobian=True):
+        asked.append(jacobian)
+        return term.linearise(candidate, jacobian)
+
+    refine_pose(pose, recording, 3)
+    assert asked == [True, True, True, False]
+
+
 @pytest.mark.parametrize("pair_id", PAIR_IDS)
 def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
     """What the tracker does: Levenberg-Marquardt from the verified PnP pose, then one loss
@@ -337,10 +357,10 @@ def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     refinement at the start pose instead of raising or returning NaN."""
     start = REF_POSE.clone()
     flat = Linearisation(torch.ones(20), torch.zeros(20, 6), 2.0)
-    pose, accepted = refine_pose(start, lambda pose: flat, 4)
+    pose, accepted = refine_pose(start, lambda pose, jacobian=True: flat, 4)
     assert accepted == 0 and torch.equal(pose, start)
     broken = Linearisation(torch.full((20,), float("nan")), torch.ones(20, 6), 2.0)
-    pose, accepted = refine_pose(start, lambda pose: broken, 4)
+    pose, accepted = refine_pose(start, lambda pose, jacobian=True: broken, 4)
     assert accepted == 0 and torch.equal(pose, start)
 
 

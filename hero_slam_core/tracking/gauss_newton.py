@@ -31,7 +31,7 @@ class Linearisation:
     """
 
     residuals: torch.Tensor  # (M,)
-    jacobian: torch.Tensor  # (M, 6) d residual / d xi
+    jacobian: torch.Tensor | None  # (M, 6) d residual / d xi; None where only the cost is wanted
     huber: float  # robust threshold, in sigmas
     mask: torch.Tensor | None = None  # (M,) bool
 
@@ -68,9 +68,8 @@ class Linearisation:
         if any(p.mask is not None for p in parts):
             masks = torch.cat([p.mask if p.mask is not None else torch.ones_like(p.residuals, dtype=torch.bool)
                                for p in parts])
-        return Linearisation(
-            torch.cat([p.residuals for p in parts]), torch.cat([p.jacobian for p in parts]), parts[0].huber, masks
-        )
+        jacobian = None if any(p.jacobian is None for p in parts) else torch.cat([p.jacobian for p in parts])
+        return Linearisation(torch.cat([p.residuals for p in parts]), jacobian, parts[0].huber, masks)
 
 
 def image_jacobian(
@@ -96,7 +95,7 @@ def depth_jacobian(points: torch.Tensor) -> torch.Tensor:
 
 
 def refine_pose(
-    pose: torch.Tensor, linearise: Callable[[torch.Tensor], Linearisation | None], iterations: int,
+    pose: torch.Tensor, linearise: Callable[..., Linearisation | None], iterations: int,
     damping: float = 1e-3, converged: float = 1e-4,
 ) -> tuple[torch.Tensor, int]:
     """Levenberg-Marquardt from ``pose``; returns the refined pose and the accepted steps.
@@ -104,13 +103,15 @@ def refine_pose(
     A step is kept only when the robust cost falls; a rejected step raises the damping, so the
     result is never worse (by this cost) than the start. An accepted step below ``converged``
     (radians and metres: 0.1 mm) ends the refinement: the next would change nothing visible.
+    ``linearise(pose, jacobian=False)`` may leave the Jacobian out: the last step's trial pose
+    is only judged by its cost (a third of a linearisation's work saved).
     """
     current = linearise(pose)
     if current is None:
         return pose, 0
     cost = current.cost()
     accepted = 0
-    for _ in range(iterations):
+    for iteration in range(iterations):
         weights = current.weights
         weighted = current.jacobian * weights[:, None]
         hessian = current.jacobian.T @ weighted
@@ -121,7 +122,7 @@ def refine_pose(
         if not bool(torch.isfinite(step).all()):
             break
         candidate = pose @ se3_exp(step)  # exp is a rotation: re-projected once, at the end
-        trial = linearise(candidate)
+        trial = linearise(candidate, jacobian=iteration < iterations - 1)
         trial_cost = trial.cost() if trial is not None else float("inf")
         if trial_cost < cost:
             pose, current, cost, damping = candidate, trial, trial_cost, damping / 10

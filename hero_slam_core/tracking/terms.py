@@ -56,9 +56,10 @@ class TrackingTerm(abc.ABC):
     def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
         """Weighted loss terms at camera-to-world ``pose`` (4, 4); keys are reported per term."""
 
-    def linearise(self, pose: torch.Tensor) -> Linearisation | None:
-        """Residual rows for the Levenberg-Marquardt refinement; terms without a residual form
-        (the rendering losses) take part through ``losses`` only."""
+    def linearise(self, pose: torch.Tensor, jacobian: bool = True) -> Linearisation | None:
+        """Residual rows for the Levenberg-Marquardt refinement (without ``jacobian``, the
+        residuals alone); terms without a residual form (the rendering losses) take part
+        through ``losses`` only."""
         return None
 
 

@@ -103,7 +103,8 @@ class Tracker:
             initial_pose = min(candidates, key=lambda pose: self._loss_at(active, pose))
         if self.cfg.gauss_newton_iterations:
             initial_pose, _ = refine_pose(
-                initial_pose, lambda pose: Linearisation.concatenate([term.linearise(pose) for term in active]),
+                initial_pose,
+                lambda pose, jacobian=True: Linearisation.concatenate([term.linearise(pose, jacobian) for term in active]),
                 self.cfg.gauss_newton_iterations,
             )
         device = initial_pose.device

@@ -326,10 +326,11 @@ class WarpingTerm(TrackingTerm):
         return rgb, masked_mean(depth, warped.visible)
 
     # --------------------------------------------------- Gauss-Newton residuals
-    def linearise(self, pose: torch.Tensor) -> Linearisation | None:
+    def linearise(self, pose: torch.Tensor, jacobian: bool = True) -> Linearisation | None:
         """The warping losses' residuals at ``pose``: keypoint reprojection (pixels), colour of
         the plane-warped patches less each patch's mean (SSIM is blind to a brightness offset,
-        and so is this), and the patches' moved depth against the depth measured where they land."""
+        and so is this), and the patches' moved depth against the depth measured where they land;
+        with ``jacobian``, their derivatives in the pose too."""
         if not self._ready:
             return None
         self._refresh_visibility(pose)
@@ -341,38 +342,35 @@ class WarpingTerm(TrackingTerm):
             points, target, sigma = self._kp
             moved = points @ rotation.T + translation
             u, v, z = project(camera, moved)
-            # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1).
-            jacobian = image_jacobian(camera.fx, camera.fy, moved, self._unit_slopes[0], self._unit_slopes[1])
             scale = sigma * self.cfg.gn_sigma_kp_px
+            rows = None
+            if jacobian:  # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1)
+                unit = image_jacobian(camera.fx, camera.fy, moved, self._unit_slopes[0], self._unit_slopes[1])
+                rows = (unit / scale[:, None]).reshape(-1, 6)
             parts.append(Linearisation(
-                torch.cat([(u - target[:, 0]) / scale, (v - target[:, 1]) / scale]),
-                (jacobian / scale[:, None]).reshape(-1, 6), self.cfg.gn_huber, (z > 0).repeat(2),
+                torch.cat([(u - target[:, 0]) / scale, (v - target[:, 1]) / scale]), rows, self.cfg.gn_huber,
+                (z > 0).repeat(2),
             ))
         rgb, depth = "rgb" in self.enabled, "depth" in self.enabled
         for patch in self._gn_patches:
             warped = self._project_patch(patch, rotation, translation)
-            rows = warped.visible[:, None].expand(warped.u.shape).reshape(-1)
-            # One image Jacobian call for the grey-level and the depth slopes.
-            slopes_u, slopes_v = [], []
+            visible = warped.visible[:, None].expand(warped.u.shape).reshape(-1)
+            jacobians = None
             if rgb:
                 grey, grey_du, grey_dv = sample_planes(self._frame.intensity_with_gradients, warped.grid, warped.u.shape)
-                slopes_u.append(grey_du)
-                slopes_v.append(grey_dv)
-            if depth:
-                slopes_u.append(warped.seen_du)
-                slopes_v.append(warped.seen_dv)
-            jacobians = image_jacobian(camera.fx, camera.fy, warped.points, torch.stack(slopes_u), torch.stack(slopes_v))
+            if jacobian:  # one image Jacobian call for the grey-level and the depth slopes
+                slopes = [(grey_du, grey_dv)] if rgb else []
+                slopes += [(warped.seen_du, warped.seen_dv)] if depth else []
+                jacobians = image_jacobian(camera.fx, camera.fy, warped.points, *map(torch.stack, zip(*slopes)))
             if rgb:
                 residual = grey - grey.mean(1, keepdim=True) - patch["intensity_centred"]
-                jacobian = jacobians[0] - jacobians[0].mean(1, keepdim=True)
                 sigma = self.cfg.gn_sigma_rgb
-                parts.append(Linearisation(
-                    residual.reshape(-1) / sigma, jacobian.reshape(-1, 6) / sigma, self.cfg.gn_huber, rows,
-                ))
+                rows = None if jacobians is None else (jacobians[0] - jacobians[0].mean(1, keepdim=True)).reshape(-1, 6) / sigma
+                parts.append(Linearisation(residual.reshape(-1) / sigma, rows, self.cfg.gn_huber, visible))
             if depth:
                 moved = warped.moved_measured
                 scale = patch["scale"][:, None] * self.cfg.gn_sigma_depth
                 residual = (moved[..., 2] - warped.seen_depth) / scale
-                jacobian = (depth_jacobian(moved) - jacobians[-1]) / scale[..., None]
-                parts.append(Linearisation(residual.reshape(-1), jacobian.reshape(-1, 6), self.cfg.gn_huber, rows))
+                rows = None if jacobians is None else ((depth_jacobian(moved) - jacobians[-1]) / scale[..., None]).reshape(-1, 6)
+                parts.append(Linearisation(residual.reshape(-1), rows, self.cfg.gn_huber, visible))
         return Linearisation.concatenate(parts)
