@@ -4,7 +4,8 @@ On a 2-core machine much per-frame work is a chain of small steps that leaves on
 independent steps (a frame's lookup planes, its keypoints, its dense descriptors) run side by
 side on these threads. The pools are shared by every Slam in the process and created on first
 use; jobs submitted here must not wait for other jobs of the same pool (no nesting), so a full
-pool only delays, never deadlocks.
+pool only delays, never deadlocks. A thread that already runs beside other heavy work (a live
+tracker's prepare thread, next to its track thread) runs its jobs inline instead.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
+_THIS_THREAD = threading.local()
 _POOLS_LOCK = threading.Lock()
 _BACKGROUND_WORKERS = 2  # a frame's lookup planes and its dense descriptors at once
 
@@ -27,7 +29,22 @@ def shared_pool(workers: int) -> ThreadPoolExecutor:
         return pool
 
 
+def run_inline_on_this_thread(inline: bool = True) -> None:
+    """Make :func:`in_background` run jobs at once on the calling thread: where this thread
+    already shares the two cores with another busy one, more threads only contend for them and
+    for the GIL (the live tracker: 29.5 / 29.0 Hz inline against 24.6 / 25.6 Hz with its prepare
+    split across workers, 40 s runs at 30 Hz input)."""
+    _THIS_THREAD.inline = inline
+
+
 def in_background(job: Callable, *args) -> Future:
-    """Start ``job(*args)`` on a worker thread while the caller goes on; ``.result()`` joins it
-    (and re-raises what it raised)."""
+    """Start ``job(*args)`` on a worker thread while the caller goes on (inline on a thread that
+    asked for it); ``.result()`` joins it and re-raises what it raised."""
+    if getattr(_THIS_THREAD, "inline", False):
+        done: Future = Future()
+        try:
+            done.set_result(job(*args))
+        except BaseException as error:  # handed to .result(), as a worker's would be
+            done.set_exception(error)
+        return done
     return shared_pool(_BACKGROUND_WORKERS).submit(job, *args)

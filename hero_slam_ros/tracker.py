@@ -48,6 +48,7 @@ from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_tum_trajectory
+from hero_slam_core.parallel import run_inline_on_this_thread
 from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam, warm_up_torch
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
@@ -517,6 +518,8 @@ class TrackerNode(WorkerNode):
                              self._stage_s["prepare"], bool(self._prepared))
 
     def _prepare_loop(self) -> None:
+        # This thread already runs beside the track thread: Slam.prepare's side jobs run inline.
+        run_inline_on_this_thread()
         while True:
             with self._cond:
                 while not self._stop and (delay := self._prepare_delay()) != 0.0:

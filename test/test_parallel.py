@@ -7,7 +7,11 @@ import pytest
 
 from hero_slam_core.features.base import to_gray_uint8
 from hero_slam_core.features.orb import OrbFrontEnd, normalised_patch_descriptors
-from hero_slam_core.parallel import in_background, shared_pool
+from hero_slam_core.parallel import (
+    in_background,
+    run_inline_on_this_thread,
+    shared_pool,
+)
 
 
 def test_background_job_runs_beside_the_caller():
@@ -44,3 +48,23 @@ def test_orb_dense_descriptors_from_the_background_equal_the_direct_ones():
     features = front_end.detect(color)
     direct = normalised_patch_descriptors(to_gray_uint8(color), front_end.dense_stride, front_end.device)
     assert np.array_equal(features.dense.values.numpy(), direct.values.numpy())
+
+
+def test_a_thread_that_asked_runs_its_jobs_inline():
+    """The live tracker's prepare thread: jobs run at once on it (same thread), errors still
+    surface at .result(); other threads keep the workers."""
+    seen = {}
+
+    def body():
+        run_inline_on_this_thread()
+        seen["ident"] = threading.get_ident()
+        seen["job"] = in_background(threading.get_ident).result(timeout=5.0)
+        seen["error"] = in_background(int, "x")
+
+    thread = threading.Thread(target=body)
+    thread.start()
+    thread.join(5.0)
+    assert seen["job"] == seen["ident"]
+    with pytest.raises(ValueError):
+        seen["error"].result(timeout=5.0)
+    assert in_background(threading.get_ident).result(timeout=5.0) != threading.get_ident()
