@@ -50,11 +50,12 @@ def skew(v: torch.Tensor) -> torch.Tensor:
 def _angle_coefficients(theta2: torch.Tensor):
     """(sin t)/t, (1-cos t)/t^2, (t - sin t)/t^3 with Taylor series near zero."""
     small = theta2 < _SMALL_ANGLE**2
-    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    safe2 = torch.where(small, 1.0, theta2)
     theta = torch.sqrt(safe2)
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    sin = torch.sin(theta)
+    a = torch.where(small, 1 - theta2 / 6, sin / theta)
     b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / safe2)
-    c = torch.where(small, 1.0 / 6 - theta2 / 120, (theta - torch.sin(theta)) / (safe2 * theta))
+    c = torch.where(small, 1.0 / 6 - theta2 / 120, (theta - sin) / (safe2 * theta))
     return a, b, c
 
 
@@ -168,7 +169,8 @@ def orthonormalise(pose: torch.Tensor) -> torch.Tensor:
 def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     """Inverse of a rigid transform (..., 4, 4)."""
     rt = pose[..., :3, :3].transpose(-1, -2)
-    return compose_rt(rt, -(rt @ pose[..., :3, 3:])[..., 0])
+    top = torch.cat([rt, -(rt @ pose[..., :3, 3:])], dim=-1)
+    return torch.cat([top, pose[..., 3:, :]], dim=-2)  # the bottom row (0, 0, 0, 1) as it is
 
 
 @dataclass(frozen=True)
