@@ -15,8 +15,8 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
-_THIS_THREAD = threading.local()
 _POOLS_LOCK = threading.Lock()
+_THIS_THREAD = threading.local()  # .inline: this thread runs in_background's jobs itself
 _BACKGROUND_WORKERS = 2  # a frame's lookup planes and its dense descriptors at once
 
 

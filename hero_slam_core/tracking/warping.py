@@ -365,12 +365,16 @@ class WarpingTerm(TrackingTerm):
             if rgb:
                 residual = grey - grey.mean(1, keepdim=True) - patch["intensity_centred"]
                 sigma = self.cfg.gn_sigma_rgb
-                rows = None if jacobians is None else (jacobians[0] - jacobians[0].mean(1, keepdim=True)).reshape(-1, 6) / sigma
+                rows = None
+                if jacobians is not None:
+                    rows = (jacobians[0] - jacobians[0].mean(1, keepdim=True)).reshape(-1, 6) / sigma
                 parts.append(Linearisation(residual.reshape(-1) / sigma, rows, self.cfg.gn_huber, visible))
             if depth:
                 moved = warped.moved_measured
                 scale = patch["scale"][:, None] * self.cfg.gn_sigma_depth
                 residual = (moved[..., 2] - warped.seen_depth) / scale
-                rows = None if jacobians is None else ((depth_jacobian(moved) - jacobians[-1]) / scale[..., None]).reshape(-1, 6)
+                rows = None
+                if jacobians is not None:
+                    rows = ((depth_jacobian(moved) - jacobians[-1]) / scale[..., None]).reshape(-1, 6)
                 parts.append(Linearisation(residual.reshape(-1), rows, self.cfg.gn_huber, visible))
         return Linearisation.concatenate(parts)
