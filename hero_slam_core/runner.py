@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from .config import SlamConfig, to_dict
 from .datasets.base import RGBDSequence
-from .errors import UserError
+from .errors import DatasetError, UserError
 from .evaluation import ate, plot_trajectories, rpe
 from .io import write_cloud_ply, write_json_atomic, write_mesh_ply, write_tum_trajectory
 from .slam import STATES, Slam
@@ -63,7 +63,16 @@ def run_sequence(
     bar = tqdm(total=len(sequence), unit="frame", disable=not progress, dynamic_ncols=True)
     try:
         for i in range(len(sequence)):
-            frame = sequence[i]
+            try:
+                frame = sequence[i]
+            except DatasetError as exc:
+                if not states:  # not one frame read yet: the folder itself is what is wrong
+                    raise
+                # One unreadable image (a truncated file) costs its frame, not the run so far.
+                log.warning("frame %d skipped: %s", i, exc)
+                states["skipped"] += 1
+                bar.update(1)
+                continue
             result = slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
             states[result.state] += 1
             if (i + 1) % _RUNNING_ATE_EVERY == 0:

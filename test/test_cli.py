@@ -1,5 +1,6 @@
 """The hero-slam command line: exact output forms and user errors without tracebacks."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -80,6 +81,23 @@ def test_missing_image_is_named(tmp_path):
     result = run_cli("run", "--dataset", "tum", root, "--out", tmp_path / "out")
     assert result.returncode == 2
     assert "rgb/1.0.png" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_an_unreadable_frame_mid_run_is_skipped_with_a_warning(tmp_path):
+    """A truncated image after the first frame costs that frame only: the run goes on, names the
+    file, and writes the trajectory of every other frame (exit 0)."""
+    from hero_slam_core.datasets.synthetic import generate_sequence
+
+    room = generate_sequence(tmp_path / "room", n_frames=8, width=160, height=120, seed=0)
+    broken = sorted((room / "rgb").glob("*.png"))[3]
+    broken.write_bytes(broken.read_bytes()[:200])
+    out = tmp_path / "out"
+    result = run_cli("run", "--dataset", "synthetic", room, "--profile", "feature_metric", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert f"frame 3 skipped: cannot decode colour image: {broken}" in result.stderr
+    assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == 7
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["states"]["skipped"] == 1 and metrics["frames_seen"] == 8
 
 
 def test_cuda_request_without_cuda_is_a_clear_error(tmp_path):
