@@ -279,3 +279,40 @@ def test_bad_bags_give_clear_errors(room, tmp_path, capsys):
     with pytest.raises(UserError):
         list(BagSequence(truncated))
     shutil.rmtree(truncated)
+
+
+def test_a_corrupt_message_or_a_bad_image_costs_its_frame_only(room, tmp_path, caplog):
+    """Copied from a converted bag: frame 4's colour record is not valid CDR (skipped when the bag
+    is scanned, with a warning naming the topic) and frame 8's depth has too few bytes for its
+    size (skipped by the run, naming the frame); every other frame is tracked and written."""
+    import json
+
+    good, bag = tmp_path / "good", tmp_path / "bag"
+    convert_sequence(room, good, progress=False)
+    color_topic, depth_topic = BagTopics().color, BagTopics().depth
+    counts = {color_topic: 0, depth_topic: 0}
+    with Reader(good) as reader, Writer(bag, version=9) as writer:
+        out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=TYPESTORE) for c in reader.connections}
+        for connection, t_ns, raw in reader.messages():
+            index = counts.get(connection.topic)
+            if index is not None:
+                counts[connection.topic] += 1
+            if connection.topic == color_topic and index == 4:
+                raw = b"\x00\x01\x00\x00not an image"
+            elif connection.topic == depth_topic and index == 8:
+                msg = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+                msg.data = msg.data[: len(msg.data) // 2]
+                raw = bytes(TYPESTORE.serialize_cdr(msg, connection.msgtype))
+            writer.write(out[connection.id], t_ns, raw)
+    result = tmp_path / "out"
+    with caplog.at_level("WARNING"):
+        code = cli.main(["run", "--dataset", "bag", str(bag), "--out", str(result), "--profile", "feature_metric",
+                         "--device", "cpu", "--quiet"])
+    assert code == 0
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any(f"a {color_topic} message" in w and "cannot be decoded and is skipped" in w for w in warnings), warnings
+    # Frame 8 of the bag is frame 7 of the sequence (frame 4 is gone); its depth data is half its size.
+    assert any(w.startswith("frame 7 skipped:") and "depth" in w for w in warnings), warnings
+    assert len(np.loadtxt(result / "trajectory.txt", ndmin=2)) == len(room) - 2
+    metrics = json.loads((result / "metrics.json").read_text())
+    assert metrics["states"]["skipped"] == 1 and metrics["frames_seen"] == len(room) - 1

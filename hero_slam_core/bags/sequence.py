@@ -121,16 +121,21 @@ class BagSequence(UndistortingSequence):
             connections["ground_truth"] = truth
         return connections
 
-    def _messages(self, reader: Reader, streams: tuple[str, ...]):
-        """(stream, message) in bag order, deserialised; a corrupt message is a DatasetError."""
+    def _messages(self, reader: Reader, streams: tuple[str, ...], warn: bool = False):
+        """(stream, message) in bag order, deserialised. A message that cannot be decoded is
+        left out (with ``warn``, the first pass, a warning names it): one corrupt record costs
+        its frame, not the bag. A bag whose storage cannot be read on is a DatasetError."""
         by_id = {self._connections[s].id: s for s in streams if s in self._connections}
         wanted = [self._connections[s] for s in streams if s in self._connections]
         try:
-            for connection, _, raw in reader.messages(connections=wanted):
+            for connection, t_ns, raw in reader.messages(connections=wanted):
                 try:
                     msg = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
                 except Exception as exc:  # noqa: BLE001 - rosbags raises several types for bad CDR
-                    raise DatasetError(f"{self.root}: a {connection.topic} message cannot be decoded: {exc}") from None
+                    if warn:
+                        log.warning("%s: a %s message (recorded at %.6f s) cannot be decoded and is skipped: %s",
+                                    self.root, connection.topic, t_ns / NS_PER_S, exc)
+                    continue
                 yield by_id[connection.id], msg
         except ReaderError as exc:
             raise DatasetError(f"{self.root}: the bag is unreadable (truncated?): {exc}") from None
@@ -138,7 +143,7 @@ class BagSequence(UndistortingSequence):
     def _scan(self, reader: Reader, slop: float):
         stamps: dict[str, list[int]] = {"color": [], "depth": []}
         camera, truth_t, truth_poses = None, [], []
-        for stream, msg in self._messages(reader, ("color", "depth", "camera_info", "ground_truth")):
+        for stream, msg in self._messages(reader, ("color", "depth", "camera_info", "ground_truth"), warn=True):
             if stream == "camera_info":
                 if camera is None:
                     try:
