@@ -1,8 +1,9 @@
 """Rigid-body geometry and the pinhole camera, one convention throughout.
 
 Conventions: OpenCV optical camera frame (x right, y down, z forward); poses are 4x4
-camera-to-world matrices; pose parameters are ``[axis-angle (3), translation (3)]``. All
-torch functions are differentiable and work on any leading batch shape.
+camera-to-world matrices; pose parameters are ``[axis-angle (3), translation (3)]``. The pose
+algebra takes torch tensors (differentiable, any leading batch shape) or numpy arrays (single
+poses in float64 on the host, see ``_array_module``).
 """
 
 from __future__ import annotations
@@ -38,96 +39,112 @@ def quaternion_to_rotation(quats: np.ndarray) -> np.ndarray:
     return matrices.reshape(*quats.shape[:-1], 3, 3)
 
 
-def skew(v: torch.Tensor) -> torch.Tensor:
+Array = np.ndarray | torch.Tensor
+
+
+def _array_module(x: Array):
+    """numpy for arrays, torch for tensors: the pose algebra below serves both. A single pose
+    (a motion-model guess, a Levenberg-Marquardt step) costs far less as a float64 numpy array
+    on the host, where each torch call's fixed cost (5-10 us on a CPU) is most of the time;
+    batches and anything differentiable stay in torch."""
+    return torch if isinstance(x, torch.Tensor) else np
+
+
+def skew(v: Array) -> Array:
     """Cross-product matrix of ``v`` (..., 3) -> (..., 3, 3)."""
-    zero = torch.zeros_like(v[..., 0])
+    xp = _array_module(v)
+    zero = xp.zeros_like(v[..., 0])
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return torch.stack(
-        [zero, -z, y, z, zero, -x, -y, x, zero], dim=-1
-    ).reshape(*v.shape[:-1], 3, 3)
+    return xp.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*v.shape[:-1], 3, 3)
 
 
-def _angle_coefficients(theta2: torch.Tensor):
+def _eye3(like: Array) -> Array:
+    if isinstance(like, torch.Tensor):
+        return torch.eye(3, dtype=like.dtype, device=like.device)
+    return np.eye(3, dtype=like.dtype)
+
+
+def _angle_coefficients(theta2: Array):
     """(sin t)/t, (1-cos t)/t^2, (t - sin t)/t^3 with Taylor series near zero."""
+    xp = _array_module(theta2)
     small = theta2 < _SMALL_ANGLE**2
-    safe2 = torch.where(small, 1.0, theta2)
-    theta = torch.sqrt(safe2)
-    sin = torch.sin(theta)
-    a = torch.where(small, 1 - theta2 / 6, sin / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / safe2)
-    c = torch.where(small, 1.0 / 6 - theta2 / 120, (theta - sin) / (safe2 * theta))
+    safe2 = xp.where(small, 1.0, theta2)
+    theta = xp.sqrt(safe2)
+    sin = xp.sin(theta)
+    a = xp.where(small, 1 - theta2 / 6, sin / theta)
+    b = xp.where(small, 0.5 - theta2 / 24, (1 - xp.cos(theta)) / safe2)
+    c = xp.where(small, 1.0 / 6 - theta2 / 120, (theta - sin) / (safe2 * theta))
     return a, b, c
 
 
-def so3_exp(omega: torch.Tensor) -> torch.Tensor:
+def so3_exp(omega: Array) -> Array:
     """Rodrigues: axis-angle (..., 3) -> rotation matrix (..., 3, 3)."""
     theta2 = (omega * omega).sum(-1)
     a, b, _ = _angle_coefficients(theta2)
     k = skew(omega)
-    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(k)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    return _eye3(omega) + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
-def so3_log(rotation: torch.Tensor) -> torch.Tensor:
+def so3_log(rotation: Array) -> Array:
     """Rotation matrix (..., 3, 3) -> axis-angle (..., 3), for angles in [0, pi).
 
     atan2 of the sine (from the skew part) and the cosine (from the trace) keeps full
     precision at small angles, where acos of the trace alone would not.
     """
+    xp = _array_module(rotation)
     trace = rotation[..., 0, 0] + rotation[..., 1, 1] + rotation[..., 2, 2]
-    vee = torch.stack(
+    vee = xp.stack(
         [
             rotation[..., 2, 1] - rotation[..., 1, 2],
             rotation[..., 0, 2] - rotation[..., 2, 0],
             rotation[..., 1, 0] - rotation[..., 0, 1],
         ],
-        dim=-1,
+        -1,
     )
-    sin = 0.5 * torch.linalg.vector_norm(vee, dim=-1)
-    theta = torch.atan2(sin, 0.5 * (trace - 1))
+    sin = 0.5 * xp.sqrt((vee * vee).sum(-1))
+    theta = xp.arctan2(sin, 0.5 * (trace - 1))
     small = theta < _SMALL_ANGLE
-    factor = torch.where(small, 0.5 + theta**2 / 12, theta / (2 * torch.where(small, torch.ones_like(sin), sin)))
+    factor = xp.where(small, 0.5 + theta**2 / 12, theta / (2 * xp.where(small, xp.ones_like(sin), sin)))
     return factor[..., None] * vee
 
 
-def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+def se3_exp(xi: Array) -> Array:
     """Exponential map of twist ``[omega, v]`` (..., 6) -> pose (..., 4, 4)."""
     omega, v = xi[..., :3], xi[..., 3:]
     theta2 = (omega * omega).sum(-1)
     a, b, c = _angle_coefficients(theta2)
     k = skew(omega)
     kk = k @ k
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(k)
+    eye = _eye3(xi)
     rotation = eye + a[..., None, None] * k + b[..., None, None] * kk
     jac = eye + b[..., None, None] * k + c[..., None, None] * kk
     translation = (jac @ v[..., None])[..., 0]
     return compose_rt(rotation, translation)
 
 
-def se3_log(pose: torch.Tensor) -> torch.Tensor:
+def se3_log(pose: Array) -> Array:
     """Logarithm of a pose (..., 4, 4) -> twist ``[omega, v]`` (..., 6)."""
+    xp = _array_module(pose)
     rotation, translation = pose[..., :3, :3], pose[..., :3, 3]
     omega = so3_log(rotation)
     theta2 = (omega * omega).sum(-1)
     a, b, _ = _angle_coefficients(theta2)
     small = theta2 < _SMALL_ANGLE**2
     # V^-1 = I - K/2 + (1 - a / (2 b)) / theta^2 K^2
-    coeff = torch.where(
-        small, 1.0 / 12 + theta2 / 720, (1 - a / (2 * b)) / torch.where(small, torch.ones_like(theta2), theta2)
-    )
+    coeff = xp.where(small, 1.0 / 12 + theta2 / 720, (1 - a / (2 * b)) / xp.where(small, xp.ones_like(theta2), theta2))
     k = skew(omega)
-    eye = torch.eye(3, dtype=pose.dtype, device=pose.device).expand_as(k)
-    jac_inv = eye - 0.5 * k + coeff[..., None, None] * (k @ k)
+    jac_inv = _eye3(pose) - 0.5 * k + coeff[..., None, None] * (k @ k)
     v = (jac_inv @ translation[..., None])[..., 0]
-    return torch.cat([omega, v], dim=-1)
+    return xp.concatenate([omega, v], -1)
 
 
-def compose_rt(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+def compose_rt(rotation: Array, translation: Array) -> Array:
     """Stack (..., 3, 3) rotation and (..., 3) translation into (..., 4, 4)."""
-    top = torch.cat([rotation, translation[..., None]], dim=-1)
-    bottom = torch.zeros(*rotation.shape[:-2], 1, 4, dtype=rotation.dtype, device=rotation.device)
+    xp = _array_module(rotation)
+    top = xp.concatenate([rotation, translation[..., None]], -1)
+    bottom = xp.zeros_like(top[..., :1, :])
     bottom[..., 0, 3] = 1
-    return torch.cat([top, bottom], dim=-2)
+    return xp.concatenate([top, bottom], -2)
 
 
 def pose_from_params(params: torch.Tensor) -> torch.Tensor:
@@ -150,27 +167,37 @@ def update_pose(pose: torch.Tensor, rotation_delta: torch.Tensor, translation_de
     return compose_rt(rotation, pose[..., :3, 3] + translation_delta)
 
 
-def orthonormalise(pose: torch.Tensor) -> torch.Tensor:
+def orthonormalise(pose: Array) -> Array:
     """Project a pose's rotation block onto SO(3) (nearest rotation, via SVD).
 
     Composing float32 poses frame after frame (motion-model guesses) lets rounding errors
     compound; an inverse by transpose then amplifies them, so chained poses are re-projected.
     """
-    u, _, vh = torch.linalg.svd(pose[..., :3, :3])
-    rotation = u @ vh
-    flip = torch.linalg.det(rotation) < 0
-    if flip.any():
-        u = u.clone()
-        u[..., :, 2] = torch.where(flip[..., None], -u[..., :, 2], u[..., :, 2])
-        rotation = u @ vh
+    xp = _array_module(pose)
+    u, _, vh = xp.linalg.svd(pose[..., :3, :3])
+    # A reflection (det -1) becomes the nearest rotation by flipping the last singular vector.
+    sign = xp.sign(xp.linalg.det(u @ vh))
+    ones = xp.ones_like(sign)
+    rotation = (u * xp.stack([ones, ones, sign], -1)[..., None, :]) @ vh
     return compose_rt(rotation, pose[..., :3, 3])
 
 
-def invert_pose(pose: torch.Tensor) -> torch.Tensor:
+def invert_pose(pose: Array) -> Array:
     """Inverse of a rigid transform (..., 4, 4)."""
-    rt = pose[..., :3, :3].transpose(-1, -2)
-    top = torch.cat([rt, -(rt @ pose[..., :3, 3:])], dim=-1)
-    return torch.cat([top, pose[..., 3:, :]], dim=-2)  # the bottom row (0, 0, 0, 1) as it is
+    xp = _array_module(pose)
+    rt = pose[..., :3, :3].swapaxes(-1, -2)
+    top = xp.concatenate([rt, -(rt @ pose[..., :3, 3:])], -1)
+    return xp.concatenate([top, pose[..., 3:, :]], -2)  # the bottom row (0, 0, 0, 1) as it is
+
+
+def to_host(tensor: torch.Tensor) -> np.ndarray:
+    """A tensor (a pose, a twist) as a float64 host array, for the pose algebra above."""
+    return tensor.detach().cpu().numpy().astype(np.float64)
+
+
+def to_tensor(pose: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+    """A host pose back as a tensor of ``like``'s dtype and device."""
+    return torch.as_tensor(pose, dtype=like.dtype, device=like.device)
 
 
 @dataclass(frozen=True)

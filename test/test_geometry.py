@@ -145,3 +145,31 @@ def test_orthonormalise_repairs_drifted_rotation():
     assert torch.linalg.det(fixed[:3, :3]) > 0
     assert torch.allclose(fixed[:3, 3], pose[:3, 3])
     assert torch.allclose(fixed[:3, :3], pose[:3, :3], atol=0.01)
+
+
+def test_the_pose_algebra_on_host_arrays_matches_torch():
+    """The tracker's single poses go through numpy (float64 on the host); both paths must agree."""
+    xi = torch.cat([random_twists(20, 1.5), random_twists(5, 1e-6, seed=1)])
+    poses = se3_exp(xi)
+    host = se3_exp(xi.numpy())
+    assert isinstance(host, np.ndarray) and host.shape == (25, 4, 4)
+    np.testing.assert_allclose(host, poses.numpy(), atol=1e-12)
+    np.testing.assert_allclose(se3_log(host), xi.numpy(), atol=1e-9)
+    np.testing.assert_allclose(invert_pose(host[3]) @ host[3], np.eye(4), atol=1e-12)
+    single = se3_exp(xi[0].numpy())  # one twist: scalars inside, a (4, 4) array out
+    assert isinstance(single, np.ndarray) and single.shape == (4, 4)
+    drifted = poses.clone()
+    drifted[:, :3, :3] = drifted[:, :3, :3] * 1.01 + 0.005
+    np.testing.assert_allclose(orthonormalise(drifted.numpy()), orthonormalise(drifted).numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("as_array", [torch.as_tensor, np.asarray])
+def test_orthonormalise_turns_a_reflection_into_the_nearest_rotation(as_array):
+    pose = pose_from_params(torch.tensor([0.3, -0.2, 0.1, 1.0, 2.0, 3.0]))
+    mirrored = pose.clone()
+    mirrored[:3, :3] = torch.diag(torch.tensor([1.0, 1.0, -1.0])) @ pose[:3, :3] @ torch.diag(torch.tensor([1.2, 1.1, 1.0]))
+    fixed = torch.as_tensor(orthonormalise(as_array(mirrored.numpy())))
+    assert torch.allclose(torch.linalg.det(fixed[:3, :3]), torch.tensor(1.0), atol=1e-12)
+    assert torch.allclose(fixed[:3, :3] @ fixed[:3, :3].T, torch.eye(3), atol=1e-12)
+    u, _, vh = torch.linalg.svd(mirrored[:3, :3])  # nearest rotation: the smallest singular direction flips
+    assert torch.allclose(fixed[:3, :3], u @ torch.diag(torch.tensor([1.0, 1.0, -1.0])) @ vh, atol=1e-12)

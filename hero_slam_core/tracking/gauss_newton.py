@@ -16,9 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 import torch
 
-from ..geometry import orthonormalise, se3_exp
+from ..geometry import orthonormalise, se3_exp, to_host, to_tensor
 
 
 @dataclass
@@ -111,6 +112,7 @@ def refine_pose(
         return pose, 0
     cost = current.cost()
     accepted = 0
+    host = to_host(pose)  # the pose algebra of one pose runs on the host (see geometry)
     for iteration in range(iterations):
         weights = current.weights
         weighted = current.jacobian * weights[:, None]
@@ -118,17 +120,18 @@ def refine_pose(
         gradient = weighted.T @ current.residuals
         diagonal = torch.diagonal(hessian).clamp_min(1e-9)
         # Positive definite by the clamped diagonal; non-finite rows give a non-finite step.
-        step = torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient)
-        if not bool(torch.isfinite(step).all()):
+        step = to_host(torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient))
+        if not np.isfinite(step).all():
             break
-        candidate = pose @ se3_exp(step)  # exp is a rotation: re-projected once, at the end
+        candidate_host = host @ se3_exp(step)  # exp is a rotation: re-projected once, at the end
+        candidate = to_tensor(candidate_host, pose)
         trial = linearise(candidate, jacobian=iteration < iterations - 1)
         trial_cost = trial.cost() if trial is not None else float("inf")
         if trial_cost < cost:
-            pose, current, cost, damping = candidate, trial, trial_cost, damping / 10
+            host, pose, current, cost, damping = candidate_host, candidate, trial, trial_cost, damping / 10
             accepted += 1
-            if float(step.abs().max()) < converged:
+            if np.abs(step).max() < converged:
                 break
         else:
             damping *= 10
-    return (orthonormalise(pose) if accepted else pose), accepted
+    return (to_tensor(orthonormalise(host), pose) if accepted else pose), accepted

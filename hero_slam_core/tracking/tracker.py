@@ -6,11 +6,20 @@ import math
 import threading
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from ..config import TrackingConfig, uses_field
 from ..frames import DeviceFrame
-from ..geometry import invert_pose, orthonormalise, se3_exp, se3_log, update_pose
+from ..geometry import (
+    invert_pose,
+    orthonormalise,
+    se3_exp,
+    se3_log,
+    to_host,
+    to_tensor,
+    update_pose,
+)
 from .gauss_newton import Linearisation, refine_pose
 from .quality import TrackingQuality
 from .terms import TrackingContext, TrackingTerm
@@ -42,10 +51,11 @@ def motion_ratio(timestamp: float, previous: float | None, before_previous: floa
     return min((timestamp - previous) / (previous - before_previous), MAX_MOTION_EXTRAPOLATION)
 
 
-def scaled_motion(previous: torch.Tensor, before_previous: torch.Tensor, ratio: float) -> torch.Tensor:
-    """(T_{t-2}^-1 T_{t-1})^ratio: the last motion, in the camera frame, continued for ``ratio``
-    times its duration at the same twist."""
-    return se3_exp(ratio * se3_log(invert_pose(before_previous) @ previous))
+def _scaled_motion(previous: np.ndarray, before_previous: np.ndarray, ratio: float) -> np.ndarray:
+    """(T_{t-2}^-1 T_{t-1})^ratio of host poses: the last motion, in the camera frame, continued
+    for ``ratio`` times its duration at the same twist."""
+    motion = invert_pose(before_previous) @ previous
+    return motion if ratio == 1.0 else se3_exp(ratio * se3_log(motion))
 
 
 def constant_velocity_guess(
@@ -55,9 +65,8 @@ def constant_velocity_guess(
     elapsed (``motion_ratio``), or stand still at the start."""
     if before_previous is None:
         return previous.clone()
-    if ratio == 1.0:
-        return orthonormalise(previous @ invert_pose(before_previous) @ previous)
-    return orthonormalise(previous @ scaled_motion(previous, before_previous, ratio))
+    host = to_host(previous)
+    return to_tensor(orthonormalise(host @ _scaled_motion(host, to_host(before_previous), ratio)), previous)
 
 
 def offset_motion(
@@ -68,7 +77,8 @@ def offset_motion(
     after its colour image, in the colour camera). None without a motion or an offset."""
     if before_previous is None or offset_s == 0.0 or not step_s > 0 or not math.isfinite(offset_s):
         return None
-    return scaled_motion(previous, before_previous, offset_s / step_s)
+    motion = _scaled_motion(to_host(previous), to_host(before_previous), offset_s / step_s)
+    return to_tensor(motion, previous)
 
 
 def adam_steps(cfg: TrackingConfig) -> int:
@@ -120,7 +130,8 @@ class Tracker:
         for iteration in range(self.cfg.iterations):
             scoring_only = iteration == last and self.cfg.keep_best  # no step follows: no graph needed
             with self.lock, torch.set_grad_enabled(not scoring_only):
-                pose = update_pose(initial_pose, rot, trans)
+                # Without an optimiser the deltas stay zero: the pose is the initial one (no so3_exp).
+                pose = update_pose(initial_pose, rot, trans) if optimiser is not None else initial_pose
                 terms = {}
                 for term in active:
                     terms.update(term.losses(pose))
@@ -146,6 +157,6 @@ class Tracker:
             clustered=clustered,
         )
         return TrackingResult(
-            pose=orthonormalise(best_pose), loss=best_loss, state=state, quality=quality, terms=best_terms,
+            pose=to_tensor(orthonormalise(to_host(best_pose)), best_pose), loss=best_loss, state=state, quality=quality, terms=best_terms,
             iterations=self.cfg.iterations, inliers=inliers,
         )

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ..config import WarpingConfig
 from ..frames import DeviceFrame
-from ..geometry import invert_pose, pixel_directions, project
+from ..geometry import invert_pose, pixel_directions, project, to_host, to_tensor
 from ..losses import masked_mean, patch_dissimilarity
 from .gauss_newton import Linearisation, depth_jacobian, image_jacobian
 from .terms import TrackingContext, TrackingTerm
@@ -134,6 +135,7 @@ class WarpingTerm(TrackingTerm):
         device = frame.depth.device
         self._frame = frame
         self._ref_pose = context.reference_pose
+        self._ref_host = to_host(self._ref_pose)
         # The current depth image is compared at the depth camera's pose: pose @ depth_motion.
         self._depth_from_colour = invert_pose(context.depth_motion) if context.depth_motion is not None else None
         self._reference_depth_apart = context.reference_depth_motion is not None
@@ -237,20 +239,19 @@ class WarpingTerm(TrackingTerm):
         return patches
 
     # ------------------------------------------------------------------- losses
-    def _refresh_visibility(self, pose: torch.Tensor) -> None:
-        """Forget the patch depth tests once the pose has moved beyond ``_VISIBILITY_REFRESH``."""
-        pose = pose.detach()
+    def _refresh_visibility(self, pose: np.ndarray) -> None:
+        """Forget the patch depth tests once the (host) pose has moved beyond ``_VISIBILITY_REFRESH``."""
         if self._mask_pose is not None:
             moved = invert_pose(self._mask_pose) @ pose
-            angle = torch.arccos(((moved[0, 0] + moved[1, 1] + moved[2, 2] - 1) / 2).clamp(-1, 1))
-            if float(torch.linalg.vector_norm(moved[:3, 3])) < _VISIBILITY_REFRESH[0] and float(angle) < _VISIBILITY_REFRESH[1]:
+            angle = np.arccos(np.clip((np.trace(moved[:3, :3]) - 1) / 2, -1, 1))
+            if np.linalg.norm(moved[:3, 3]) < _VISIBILITY_REFRESH[0] and angle < _VISIBILITY_REFRESH[1]:
                 return
         for patch in (*self._patches, *self._gn_patches):
             patch.pop("consistent", None)
         self._mask_pose = pose
 
     def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
-        self._refresh_visibility(pose)
+        self._refresh_visibility(to_host(pose))
         relative = invert_pose(pose) @ self._ref_pose  # reference camera -> current camera
         rotation, translation = relative[:3, :3], relative[:3, 3]
         out: dict[str, torch.Tensor] = {}
@@ -333,8 +334,9 @@ class WarpingTerm(TrackingTerm):
         with ``jacobian``, their derivatives in the pose too."""
         if not self._ready:
             return None
-        self._refresh_visibility(pose)
-        relative = invert_pose(pose) @ self._ref_pose
+        host = to_host(pose)
+        self._refresh_visibility(host)
+        relative = to_tensor(invert_pose(host) @ self._ref_host, pose)  # no gradient needed: on the host
         rotation, translation = relative[:3, :3], relative[:3, 3]
         camera = self._frame.camera
         parts = []
