@@ -163,6 +163,10 @@ class WarpingConfig:
     # taken: samples ``patch_stride`` pixels apart alias finer texture (0 = none).
     grey_blur_px: float = 0.0
     n_patches: int = 512  # centres: verified keypoints first, then the steepest pixel of each grid cell
+    # At most this many of each patch set's centres are verified keypoints (evenly taken from
+    # their list; None: no limit). Keypoints crowd into the most textured corners; the grid
+    # cells spread the rest of the budget over the image.
+    max_keypoint_patches: int | None = None
     ssim_alpha: float = 0.85  # 1 = pure SSIM, below adds an L1 share (see losses.patch_dissimilarity)
     huber_px: float = 2.0
     occlusion_threshold: float = 0.05  # relative depth disagreement that marks a patch occluded
@@ -323,6 +327,9 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
         raise ConfigError(f"{where}: warping.patch_sizes must be odd sizes >= 3, got {config.warping.patch_sizes}")
     if config.warping.gn_patch_size < 3 or config.warping.gn_patch_size % 2 == 0:
         raise ConfigError(f"{where}: warping.gn_patch_size must be an odd size >= 3, got {config.warping.gn_patch_size}")
+    if config.warping.max_keypoint_patches is not None and config.warping.max_keypoint_patches < 0:
+        raise ConfigError(f"{where}: warping.max_keypoint_patches must be >= 0 (or null: no limit), got "
+                          f"{config.warping.max_keypoint_patches}")
     if config.warping.patch_stride < 1:
         raise ConfigError(f"{where}: warping.patch_stride must be >= 1 pixel, got {config.warping.patch_stride}")
     if not 0 <= config.warping.grey_blur_px <= 10:

@@ -20,8 +20,9 @@ from hero_slam_core.config import (
     load_config,
 )
 from hero_slam_core.datasets.base import Frame
+from hero_slam_core.errors import ConfigError
 from hero_slam_core.features.orb import OrbFrontEnd
-from hero_slam_core.features.verification import verify_matches
+from hero_slam_core.features.verification import Correspondences, verify_matches
 from hero_slam_core.field import SceneField
 from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
@@ -400,6 +401,31 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
     assert {(20, 9), (20, 11)} & picked  # so its vertical neighbours are chosen
     slopes = frame.intensity_with_gradients[1:, v, u].norm(dim=0)
     assert bool((depth[v.numpy(), u.numpy()] > 0).all()) and float(slopes.max()) == pytest.approx(0.25)
+
+
+def test_keypoint_centres_are_capped_and_grid_cells_fill_the_budget():
+    """With 100 verified keypoints and a budget of 64 centres, the keypoints alone would take all
+    64; ``max_keypoint_patches: 10`` keeps 10 of them, taken evenly from their list, and the
+    steepest pixels of grid cells fill the rest of the budget."""
+    ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    pixels = np.stack([rng.integers(20, 140, 100), rng.integers(20, 100, 100)], 1).astype(np.float32)
+    corr = Correspondences(pixels, pixels, np.ones((100, 3), np.float32), np.ones(100, bool), np.eye(4),
+                           np.arange(100), np.arange(100), np.ones(100, np.float32))
+    centres = {}
+    for cap in (None, 10):
+        term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], n_patches=64, max_keypoint_patches=cap))
+        u, v = term._patch_centres(ref, corr, 64, margin=4)
+        centres[cap] = np.stack([u.numpy(), v.numpy()], 1)
+    assert np.array_equal(centres[None], pixels[:64])  # no limit: the budget is all keypoints
+    kept = pixels[np.linspace(0, 99, 10).round().astype(int)]
+    assert np.array_equal(centres[10][:10], kept)
+    grid = centres[10][10:]
+    assert 40 <= len(grid) <= 54  # the cells for the 54 centres left (whole cells only)
+    assert not {tuple(p) for p in grid} & {tuple(p) for p in pixels.astype(int)}  # grid picks, not keypoints
+    assert grid[:, 0].max() - grid[:, 0].min() > 100 and grid[:, 1].max() - grid[:, 1].min() > 70  # spread out
+    with pytest.raises(ConfigError, match="max_keypoint_patches must be >= 0"):
+        load_config([], {"warping": {"max_keypoint_patches": -1}})
 
 
 def test_a_term_reused_for_a_new_reference_takes_that_references_patches():

@@ -26,3 +26,9 @@ warping:
   # one blur of the grey image per frame; the README has the figures.
   patch_stride: 2
   grey_blur_px: 0.7
+  # Verified keypoints (all still in the keypoint residuals) centre at most 16 of the patches;
+  # the grid cells spread the other 240 over the image. Over the 33 semireal cells, against
+  # keypoints first with no limit: 16 / 32 / 64 lower ATE in 22 / 21 / 25 and higher in 10 /
+  # 11 / 8 (geometric mean of the ratios 0.915 / 0.914 / 0.922; dev-fr2desk every 5th frame
+  # 0.095 -> 0.084 / 0.104 / 0.090 cm), at the same cost; the README has the figures.
+  max_keypoint_patches: 16

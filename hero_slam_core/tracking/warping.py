@@ -170,14 +170,19 @@ class WarpingTerm(TrackingTerm):
         return self._ready
 
     def _patch_centres(self, ref: DeviceFrame, corr, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Verified keypoints first (textured and matched), then the pixel of steepest grey-level
-        slope in each cell of a grid (spread over the image, and where alignment has something
-        to hold on to; in a cell without texture it is still a depth measurement)."""
+        """Verified keypoints first (textured and matched; at most ``max_keypoint_patches``,
+        taken evenly from their list), then the pixel of steepest grey-level slope in each cell
+        of a grid (spread over the image, and where alignment has something to hold on to; in a
+        cell without texture it is still a depth measurement)."""
         h, w = ref.depth.shape
         device = ref.depth.device
         us, vs = [], []
         if corr is not None:
-            px = torch.from_numpy(corr.ref_pixels[corr.inliers]).to(device).round().long()
+            pixels = corr.ref_pixels[corr.inliers]
+            cap = self.cfg.max_keypoint_patches
+            if cap is not None and len(pixels) > cap:
+                pixels = pixels[np.linspace(0, len(pixels) - 1, cap).round().astype(np.int64)]
+            px = torch.from_numpy(pixels).to(device).round().long()
             us.append(px[:, 0])
             vs.append(px[:, 1])
         n_more = max(0, count - sum(len(u) for u in us))
