@@ -54,6 +54,7 @@ def test_unknown_key_is_named_with_file(tmp_path):
         ("mapping:\n  background: 1\n", "mapping.background"),
         ("scene:\n  bounds: 3\n", "scene.bounds"),
         ("tracking: 3\n", "tracking"),
+        ("warping:\n  max_keypoint_patches: lots\n", "warping.max_keypoint_patches"),  # int or null
     ],
 )
 def test_wrong_types_are_named(tmp_path, text, key):
@@ -61,6 +62,13 @@ def test_wrong_types_are_named(tmp_path, text, key):
     bad.write_text(text)
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_config([bad])
+
+
+def test_null_is_accepted_where_a_setting_may_be_none(tmp_path):
+    f = tmp_path / "ok.yaml"
+    f.write_text("warping:\n  max_keypoint_patches: null\n")
+    assert load_config([config_path("profiles/feature_metric"), f]).warping.max_keypoint_patches is None
+    assert load_config([config_path("profiles/feature_metric")]).warping.max_keypoint_patches == 16
 
 
 def test_int_is_accepted_for_float(tmp_path):
