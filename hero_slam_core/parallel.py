@@ -29,12 +29,12 @@ def shared_pool(workers: int) -> ThreadPoolExecutor:
         return pool
 
 
-def run_inline_on_this_thread(inline: bool = True) -> None:
+def run_inline_on_this_thread() -> None:
     """Make :func:`in_background` run jobs at once on the calling thread: where this thread
     already shares the two cores with another busy one, more threads only contend for them and
     for the GIL (the live tracker: 29.5 / 29.0 Hz inline against 24.6 / 25.6 Hz with its prepare
     split across workers, 40 s runs at 30 Hz input)."""
-    _THIS_THREAD.inline = inline
+    _THIS_THREAD.inline = True
 
 
 def in_background(job: Callable, *args) -> Future:

@@ -16,7 +16,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-import torch
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import (
     Point,
@@ -182,7 +181,7 @@ def odometry(
         if not dt > 0:
             raise ValueError(f"the twist needs a stamp after the previous pose's, got dt={dt} s")
         delta = np.linalg.inv(np.asarray(previous, dtype=np.float64)) @ np.asarray(pose, dtype=np.float64)
-        (wx, wy, wz, vx, vy, vz) = (se3_log(torch.from_numpy(delta)).numpy() / dt).tolist()
+        (wx, wy, wz, vx, vy, vz) = (se3_log(delta) / dt).tolist()
         msg.twist.twist = Twist(linear=Vector3(x=vx, y=vy, z=vz), angular=Vector3(x=wx, y=wy, z=wz))
         twist_variance = variances[state]
     msg.twist.covariance = np.diag(np.full(6, twist_variance)).ravel()
