@@ -141,6 +141,12 @@ class FeatureConfig:
     ransac_threshold_px: float = 3.0
     ransac_iterations: int = 200
     min_inliers: int = 15  # fewer verified inliers: no feature-based pose for this frame
+    # A frame about to be lost (no verified pose against the reference or a keyframe) is matched
+    # once more to the newest tracked frame, with denser ORB detections in both: a motion-blurred
+    # image keeps few corners above the usual FAST threshold. 0 = no retry (learned front-ends
+    # never retry: their detector has no such threshold to relax).
+    retry_max_keypoints: int = 2000
+    retry_orb_fast_threshold: int = 10
 
 
 WARPING_LOSSES = ("rgb", "depth", "kp", "feat")

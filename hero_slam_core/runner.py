@@ -117,6 +117,7 @@ def write_outputs(
         "fps": processed / elapsed if elapsed > 0 else 0.0,
         "states": {state: states.get(state, 0) for state in STATES},
         "relocalisations": slam.relocalisations,
+        "dense_retries": slam.dense_retries,
         "interrupted": interrupted,
         "ate_rmse_cm": None,
         "failed": None,

@@ -23,7 +23,7 @@ import torch
 from .config import SlamConfig, uses_field
 from .datasets.base import Frame
 from .errors import ConfigError
-from .features import make_front_end
+from .features import make_front_end, make_retry_front_end
 from .features.base import FrameFeatures
 from .field import SceneField
 from .frames import DeviceFrame
@@ -133,7 +133,8 @@ class Slam:
         self.uses_field = uses_field(cfg.tracking)
         # Built here so that a missing weight file is reported before any frame arrives.
         self.association = (
-            FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed)
+            FeatureAssociation(cfg.features, make_front_end(cfg.features, self.device), cfg.seed,
+                               make_retry_front_end(cfg.features, self.device))
             if profile != "rendering" else None
         )
         # Guards the field: tracker and mapper iterations never interleave their forward/backward.
@@ -181,6 +182,8 @@ class Slam:
             self._worker_error: BaseException | None = None
             self.timings: dict[str, list[float]] = {"track_ms": [], "map_ms": []}
             self.relocalisations = 0
+            self.dense_retries = 0  # lost frames kept tracked by the denser retry detector
+            self._retry_failed = False  # since the last tracked frame
 
     @property
     def initialised(self) -> bool:
@@ -277,7 +280,7 @@ class Slam:
                                timings_ms={"map_ms": init_ms})
 
         start = time.perf_counter()
-        result, message, tracked_against = self._track(device_frame, features)
+        result, message, tracked_against, features = self._track(device_frame, features)
         device_frame.release_depth_lookups()
         track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
@@ -294,9 +297,11 @@ class Slam:
         self._remember(result.pose, frame.timestamp)
         if result.state == "lost":
             self._before_last_pose = None  # no velocity from a lost frame: it would compound the error
-        elif features is not None:
-            self._keep_reference(device_frame, frame, features, result.pose, is_keyframe, tracked_against,
-                                 result.inliers or 0)
+        else:
+            self._retry_failed = False
+            if features is not None:
+                self._keep_reference(device_frame, frame, features, result.pose, is_keyframe, tracked_against,
+                                     result.inliers or 0)
         map_ms = 0.0
         if is_keyframe or run_mapping:
             if is_keyframe:
@@ -316,10 +321,11 @@ class Slam:
             timings_ms={"track_ms": track_ms, "map_ms": map_ms}, message=message,
         )
 
-    def _track(self, frame: DeviceFrame, features) -> tuple[TrackingResult, str, int | None]:
+    def _track(self, frame: DeviceFrame, features) -> tuple[TrackingResult, str, int | None, FrameFeatures | None]:
         """Track from the motion-model and feature-based candidates; relocalise when lost.
 
-        Also returns the frame id of the view the warping losses compared against (None: none)."""
+        Also returns the frame id of the view the warping losses compared against (None: none)
+        and the frame's features (denser ones when a retry with them kept it tracked)."""
         association = None
         if features is not None and self._reference is not None:
             association = self.association.associate(self._reference, features)
@@ -339,7 +345,7 @@ class Slam:
         result = self.tracker.track(frame, candidates, self._context(association, features, depth_motion))
         against = association.view.frame_id if association is not None else None
         if result.state == "ok" or self.relocaliser is None:
-            return result, "", against
+            return result, "", against, features
         # Weak or lost: a recent keyframe may explain this frame better than the reference does
         # (a jump back to a known place, or the reference was a poor one), or the newest tracked
         # frame may (fast motion took the camera away from an older reference).
@@ -359,8 +365,20 @@ class Slam:
                 self.relocalisations += 1
                 kind = "frame" if newer else "keyframe"
                 message = f"relocalised against {kind} {found.view.frame_id} ({retry.inliers} inliers)"
-                return retry, message, found.view.frame_id
-        return result, "tracking lost" if result.state == "lost" else "", against
+                return retry, message, found.view.frame_id, features
+        if result.state == "lost" and self._latest is not None and not self._retry_failed:
+            # Denser keypoints in this frame and the newest tracked one; a failed retry (about
+            # 70 ms on 2 cores) is not repeated until a frame is tracked again.
+            self._retry_failed = True
+            dense = self.association.associate_densely(self._latest, frame.color.cpu().numpy())
+            if dense is not None and dense[0].pose is not None:
+                found, dense_features = dense
+                retry = self.tracker.track(frame, [found.pose], self._context(found, dense_features, depth_motion))
+                if retry.state != "lost":
+                    self.dense_retries += 1
+                    message = f"tracked with denser keypoints against frame {found.view.frame_id} ({retry.inliers} inliers)"
+                    return retry, message, found.view.frame_id, dense_features
+        return result, "tracking lost" if result.state == "lost" else "", against, features
 
     def _newest_views(self) -> list[PosedView]:
         """The newest tracked frame and the newest that kept the reference (often the same):

@@ -2,6 +2,7 @@
 
 import copy
 
+import cv2
 import numpy as np
 import pytest
 
@@ -57,9 +58,12 @@ def test_without_keyframes_to_try_the_same_jump_is_not_recovered(room):
     assert result.state != "ok"
 
 
-def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resumes(room):
+def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resumes(room, monkeypatch):
     slam = feature_metric_slam(room)
     keyframes_before = len(slam.keyframe_trajectory()[0])
+    retries = []  # the denser retry runs for the first lost frame only, not for each of the streak
+    real_retry = slam.association.associate_densely
+    monkeypatch.setattr(slam.association, "associate_densely", lambda *a: retries.append(a) or real_retry(*a))
     garbage = replay(room[len(room) - 1], 2000)
     rng = np.random.default_rng(0)
     garbage.color = rng.random(garbage.color.shape, dtype=np.float32)
@@ -70,6 +74,7 @@ def test_an_unrecognisable_frame_is_lost_kept_out_of_the_map_and_tracking_resume
         assert lost.state == "lost"
         assert not lost.is_keyframe
     assert len(slam.keyframe_trajectory()[0]) == keyframes_before
+    assert len(retries) == 1 and slam.dense_retries == 0
     back = slam.process(replay(room[len(room) - 1], 3000))
     assert back.state in ("ok", "weak")
     assert translation_error_cm(back.pose, slam.trajectory()[1][len(room) - 1]) < 1.0
@@ -95,3 +100,33 @@ def test_frames_that_outgrow_their_reference_are_tracked_against_the_newest_fram
         assert references[r.index] == r.index - 1  # that frame, tracked from the old reference, takes over
     for r, i in zip(results, range(len(room))):
         assert translation_error_cm(r.pose, room[i].gt_pose) < 1.0
+
+
+def motion_blurred(frame, length: int):
+    """The frame as a camera swept sideways during its exposure saw it: a horizontal box blur."""
+    blurred = copy.copy(frame)
+    kernel = np.zeros((length, length), np.float32)
+    kernel[length // 2, :] = 1.0 / length
+    blurred.color = cv2.filter2D(frame.color, -1, kernel)
+    return blurred
+
+
+@pytest.mark.parametrize("retry_max_keypoints", [2000, 0])
+def test_a_motion_blurred_frame_is_kept_tracked_by_the_denser_retry_detector(room, retry_max_keypoints):
+    """A 17-pixel blur leaves about 25 FAST corners above the usual threshold, too few to verify
+    against the last frame (and the keyframes); the retry's denser detections in both images
+    verify about 90. Without the retry the frame is lost."""
+    cfg = load_config([config_path("synthetic"), config_path("cpu"), config_path("profiles/feature_metric")],
+                      {"features": {"retry_max_keypoints": retry_max_keypoints}})
+    slam = Slam(cfg, room.camera, bounds=room.scene_bounds)
+    for i in range(21):
+        slam.process(room[i], initial_pose=room[i].gt_pose if i == 0 else None)
+    result = slam.process(motion_blurred(room[21], 17))
+    after = slam.process(room[22])
+    assert after.state == "ok"
+    if retry_max_keypoints:
+        assert result.state != "lost" and slam.dense_retries == 1
+        assert result.message == f"tracked with denser keypoints against frame 20 ({result.inliers} inliers)"
+        assert translation_error_cm(result.pose, room[21].gt_pose) < 1.5
+    else:
+        assert result.state == "lost" and slam.dense_retries == 0

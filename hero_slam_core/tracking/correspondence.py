@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -57,18 +57,33 @@ class Association:
 
 
 class FeatureAssociation:
-    """Front-end + RANSAC verification with the configured thresholds."""
+    """Front-end + RANSAC verification with the configured thresholds; ``retry_front_end``
+    (a denser detector, or None) serves frames about to be lost."""
 
-    def __init__(self, cfg: FeatureConfig, front_end: FrontEnd, seed: int = 0):
+    def __init__(self, cfg: FeatureConfig, front_end: FrontEnd, seed: int = 0, retry_front_end: FrontEnd | None = None):
         self.cfg = cfg
         self.front_end = front_end
+        self.retry_front_end = retry_front_end
         self.seed = seed
 
     def detect(self, color: np.ndarray) -> FrameFeatures:
         return self.front_end.detect(color)
 
-    def associate(self, view: PosedView, features: FrameFeatures, min_inliers: int | None = None) -> Association:
-        matches = self.front_end.match(view.features, features)
+    def associate_densely(self, view: PosedView, color: np.ndarray) -> tuple[Association, FrameFeatures] | None:
+        """Detect afresh with the denser detector in both the view and ``color`` (the current
+        RGB image) and associate those; None without a retry detector. Returns the current
+        frame's dense features too: they serve its warping losses and its own view."""
+        if self.retry_front_end is None:
+            return None
+        reference = self.retry_front_end.detect(view.frame.color.cpu().numpy())
+        features = self.retry_front_end.detect(color)
+        dense_view = replace(view, features=reference)
+        return self.associate(dense_view, features, front_end=self.retry_front_end), features
+
+    def associate(
+        self, view: PosedView, features: FrameFeatures, min_inliers: int | None = None, front_end: FrontEnd | None = None,
+    ) -> Association:
+        matches = (front_end or self.front_end).match(view.features, features)
         corr = verify_matches(
             view.features, features, matches, view.depth, view.frame.camera,
             threshold_px=self.cfg.ransac_threshold_px, iterations=self.cfg.ransac_iterations,
