@@ -281,8 +281,20 @@ def backproject(camera: PinholeCamera, u: torch.Tensor, v: torch.Tensor, depth: 
 
 def project(camera: PinholeCamera, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Camera-frame points (..., 3) -> pixel u, v and depth z (z clamped away from 0)."""
-    z = points[..., 2]
-    safe_z = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    u = camera.fx * points[..., 0] / safe_z + camera.cx
-    v = camera.fy * points[..., 1] / safe_z + camera.cy
-    return u, v, z
+    return project_xyz(camera, points[..., 0], points[..., 1], points[..., 2])
+
+
+def project_xyz(
+    camera: PinholeCamera, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`project` of points given as coordinate arrays: ``project_xyz(camera, *points)``
+    of channel-first points (3, ...), whose coordinates are contiguous arrays."""
+    safe_z = z.masked_fill(z.abs() < 1e-6, 1e-6)
+    return camera.fx * x / safe_z + camera.cx, camera.fy * y / safe_z + camera.cy, z
+
+
+def transform_points(rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """R X + t of channel-first points (3, ...): one (3, 3) x (3, M) product, about a fifth of
+    the time (M, 3) x (3, 3) takes on a CPU at M of a few thousand (K = 3 suits that kernel
+    badly), and the result's coordinates stay contiguous."""
+    return torch.addmm(translation[:, None], rotation, points.reshape(3, -1)).reshape(points.shape)

@@ -15,10 +15,12 @@ from hero_slam_core.geometry import (
     params_from_pose,
     pose_from_params,
     project,
+    project_xyz,
     se3_exp,
     se3_log,
     so3_exp,
     so3_log,
+    transform_points,
     update_pose,
 )
 
@@ -173,3 +175,15 @@ def test_orthonormalise_turns_a_reflection_into_the_nearest_rotation(as_array):
     assert torch.allclose(fixed[:3, :3] @ fixed[:3, :3].T, torch.eye(3), atol=1e-12)
     u, _, vh = torch.linalg.svd(mirrored[:3, :3])  # nearest rotation: the smallest singular direction flips
     assert torch.allclose(fixed[:3, :3], u @ torch.diag(torch.tensor([1.0, 1.0, -1.0])) @ vh, atol=1e-12)
+
+
+def test_transform_points_is_r_x_plus_t_of_channel_first_points():
+    generator = torch.Generator().manual_seed(3)
+    points = torch.randn(5, 7, 3, generator=generator)
+    pose = se3_exp(torch.tensor([0.3, -0.2, 0.1, 0.5, 0.1, -0.4]))
+    moved = transform_points(pose[:3, :3], pose[:3, 3], points.permute(2, 0, 1).contiguous())
+    assert moved.shape == (3, 5, 7)
+    assert torch.allclose(moved.permute(1, 2, 0), points @ pose[:3, :3].T + pose[:3, 3], atol=1e-12)
+    cam = PinholeCamera(500.0, 510.0, 320.0, 240.0, 640, 480)
+    for first, second in zip(project_xyz(cam, *moved), project(cam, moved.permute(1, 2, 0))):
+        assert torch.equal(first, second)

@@ -28,7 +28,7 @@ from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
     PinholeCamera,
     pose_from_params,
-    project,
+    project_xyz,
     se3_exp,
     update_pose,
 )
@@ -205,7 +205,7 @@ def test_patch_stride_spreads_the_samples_and_keeps_the_homography_exact():
     centre, and on planar walls it still matches exactly at the true pose."""
     term, cur = room_patch_term(WarpingConfig(losses=["rgb", "depth"], patch_sizes=[3], patch_stride=3))
     patch = term._patches[0]
-    u, v, _ = project(cur.camera, patch["plane_points"])  # reference pixels of the samples
+    u, v, _ = project_xyz(cur.camera, *patch["plane_points"])  # reference pixels of the samples
     offsets = torch.stack([u - u[:, 4:5], v - v[:, 4:5]], dim=-1)  # sample 4 is the centre
     expected = torch.tensor([[du, dv] for dv in (-3.0, 0.0, 3.0) for du in (-3.0, 0.0, 3.0)])
     assert torch.allclose(offsets, expected.expand_as(offsets), atol=1e-3)
@@ -263,7 +263,7 @@ def numeric_jacobian(term: WarpingTerm, pose: torch.Tensor, eps: float) -> torch
         plus, minus = term.linearise(pose @ se3_exp(step)), term.linearise(pose @ se3_exp(-step))
         assert len(plus.residuals) == len(minus.residuals)
         columns.append((plus.residuals - minus.residuals) / (2 * eps))
-    return torch.stack(columns, dim=1)
+    return torch.stack(columns)  # (6, M), as Linearisation holds it
 
 
 @pytest.mark.parametrize("loss", ["rgb", "depth"])
@@ -276,8 +276,8 @@ def test_patch_residual_jacobians_match_finite_differences(loss):
     rows = term.linearise(pose)
     counted = rows.mask if rows.mask is not None else torch.ones(len(rows.residuals), dtype=torch.bool)
     assert int(counted.sum()) > 100
-    analytic, numeric = rows.jacobian[counted], numeric_jacobian(term, pose, 1e-4)[counted]
-    cosine = torch.nn.functional.cosine_similarity(analytic, numeric, dim=0)
+    analytic, numeric = rows.jacobian[:, counted], numeric_jacobian(term, pose, 1e-4)[:, counted]
+    cosine = torch.nn.functional.cosine_similarity(analytic, numeric, dim=1)
     assert bool((cosine > 0.98).all()), cosine
 
 
@@ -311,7 +311,7 @@ def test_cost_only_linearisation_has_the_same_residuals_and_ends_the_refinement(
     assert term.prepare(frame, context)
     pose = perturbed(truth, 0.1)
     full, cost_only = term.linearise(pose), term.linearise(pose, jacobian=False)
-    assert cost_only.jacobian is None and full.jacobian.shape == (len(full.residuals), 6)
+    assert cost_only.jacobian is None and full.jacobian.shape == (6, len(full.residuals))
     assert torch.equal(full.residuals, cost_only.residuals) and torch.equal(full.mask, cost_only.mask)
     asked = []
 
@@ -357,10 +357,10 @@ def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     """Rows that constrain no direction (a zero Jacobian) or a non-finite system end the
     refinement at the start pose instead of raising or returning NaN."""
     start = REF_POSE.clone()
-    flat = Linearisation(torch.ones(20), torch.zeros(20, 6), 2.0)
+    flat = Linearisation(torch.ones(20), torch.zeros(6, 20), 2.0)
     pose, accepted = refine_pose(start, lambda pose, jacobian=True: flat, 4)
     assert accepted == 0 and torch.equal(pose, start)
-    broken = Linearisation(torch.full((20,), float("nan")), torch.ones(20, 6), 2.0)
+    broken = Linearisation(torch.full((20,), float("nan")), torch.ones(6, 20), 2.0)
     pose, accepted = refine_pose(start, lambda pose, jacobian=True: broken, 4)
     assert accepted == 0 and torch.equal(pose, start)
 
@@ -369,12 +369,12 @@ def test_masked_rows_take_no_part_in_the_cost_or_the_weights():
     """Rows of patches out of view stay in place, masked: the cost is the mean over the
     counted rows, their weights are zero, and with no row counted a step is never accepted."""
     gen = torch.Generator().manual_seed(0)
-    residuals, jacobian = torch.randn(30, generator=gen), torch.randn(30, 6, generator=gen)
+    residuals, jacobian = torch.randn(30, generator=gen), torch.randn(6, 30, generator=gen)
     mask = torch.arange(30) < 20
     wild = residuals.clone()
     wild[20:] = 1e4  # garbage where the mask is off
     masked = Linearisation(wild, jacobian, 2.0, mask)
-    counted = Linearisation(residuals[:20], jacobian[:20], 2.0)
+    counted = Linearisation(residuals[:20], jacobian[:, :20], 2.0)
     assert masked.rows == 20 and masked.cost() == pytest.approx(counted.cost(), rel=1e-6)
     assert torch.equal(masked.weights[20:], torch.zeros(10)) and torch.allclose(masked.weights[:20], counted.weights)
     both = Linearisation.concatenate([masked, counted])
@@ -444,6 +444,18 @@ def test_a_term_reused_for_a_new_reference_takes_that_references_patches():
             assert torch.equal(mine["measured_points"], theirs["measured_points"])
 
 
+def test_grid_centres_kept_per_reference_follow_the_count_asked_for():
+    """The cells' picks are kept per reference and centre count: asked for 32 centres after 64
+    (fewer keypoints left more of the budget), a term gives the coarser grid a fresh term gives."""
+    ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
+    reused = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))
+    for count in (64, 32, 64):
+        mine = reused._patch_centres(ref, None, count, margin=4)
+        theirs = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._patch_centres(ref, None, count, margin=4)
+        assert all(torch.equal(a, b) for a, b in zip(mine, theirs))
+        assert count // 2 <= len(mine[0]) <= count
+
+
 def test_refinement_solves_its_own_denser_patch_set():
     """gn_patches / gn_patch_size shape the rows Levenberg-Marquardt solves and leave the
     losses' patches alone; on exact renders 24 small patches leave the pose millimetres off, the
@@ -454,7 +466,7 @@ def test_refinement_solves_its_own_denser_patch_set():
         term, _ = room_patch_term(WarpingConfig(losses=["rgb", "depth"], n_patches=32, gn_patches=count,
                                                 gn_patch_size=size))
         (losses_patches,) = term._patches  # one size, at most 32 centres (some fall on grazing walls)
-        assert losses_patches["plane_points"].shape[1] == 9 and 16 <= losses_patches["plane_points"].shape[0] <= 32
+        assert losses_patches["plane_points"].shape[2] == 9 and 16 <= losses_patches["plane_points"].shape[1] <= 32
         rows[count] = term.linearise(start).rows
         refined, _ = refine_pose(start, term.linearise, 8)
         errors[count] = pose_error(refined, CUR_POSE)

@@ -27,7 +27,14 @@ import torch.nn.functional as F
 
 from ..config import WarpingConfig
 from ..frames import DeviceFrame
-from ..geometry import invert_pose, pixel_directions, project, to_host, to_tensor
+from ..geometry import (
+    invert_pose,
+    pixel_directions,
+    project_xyz,
+    to_host,
+    to_tensor,
+    transform_points,
+)
 from ..losses import masked_mean, patch_dissimilarity
 from .gauss_newton import Linearisation, depth_jacobian, image_jacobian
 from .terms import TrackingContext, TrackingTerm
@@ -55,16 +62,17 @@ def sample_planes(planes: torch.Tensor, grid: torch.Tensor, shape: torch.Size) -
 
 
 class WarpedPatch(NamedTuple):
-    """Reference patches (N, P pixels) moved into the current frame at one relative pose."""
+    """Reference patches (N, P pixels) moved into the current frame at one relative pose.
+    Points are channel first (see ``transform_points``)."""
 
-    points: torch.Tensor  # (N, P, 3) plane points in the current camera
+    points: torch.Tensor  # (3, N, P) plane points in the current camera
     u: torch.Tensor  # (N, P) their pixels
     v: torch.Tensor
     grid: torch.Tensor  # their pixel_grid, for sampling more planes there
     seen_depth: torch.Tensor  # (N, P) depth the current frame measures there
     seen_du: torch.Tensor  # (N, P) its derivatives in u and v
     seen_dv: torch.Tensor
-    moved_measured: torch.Tensor  # (N, P, 3) the reference's measured points, moved
+    moved_measured: torch.Tensor  # (3, N, P) the reference's measured points, moved
     visible: torch.Tensor  # (N,) patches inside, on valid depth, not occluded
 
 
@@ -124,6 +132,9 @@ class WarpingTerm(TrackingTerm):
         self._ready = False
         self._slope_frame: DeviceFrame | None = None  # the reference whose slope maps are kept
         self._slopes: dict[int, torch.Tensor] = {}  # by margin (the patch sets' sizes differ)
+        # The cells' steepest pixels by (margin, count): with the keypoint patches capped, the
+        # count is the same on most frames of a reference (0.4-0.5 ms of a frame's 2.2 ms prepare).
+        self._cell_picks: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -145,7 +156,7 @@ class WarpingTerm(TrackingTerm):
         if have_keypoints and self.enabled & {"kp", "feat"}:
             inliers = torch.from_numpy(corr.inliers).to(device)
             self._kp = (
-                torch.from_numpy(corr.ref_points).to(device)[inliers],
+                torch.from_numpy(corr.ref_points).to(device)[inliers].T.contiguous(),  # (3, M)
                 torch.from_numpy(corr.cur_pixels).to(device)[inliers],
                 torch.from_numpy(corr.cur_sigmas).to(device)[inliers],
             )
@@ -188,10 +199,12 @@ class WarpingTerm(TrackingTerm):
         n_more = max(0, count - sum(len(u) for u in us))
         if n_more:
             if self._slope_frame is not ref:
-                self._slope_frame, self._slopes = ref, {}
-            if margin not in self._slopes:
-                self._slopes[margin] = textured_depth_slope(ref, margin)
-            u, v = _steepest_in_cells(self._slopes[margin], n_more, margin)
+                self._slope_frame, self._slopes, self._cell_picks = ref, {}, {}
+            if (margin, n_more) not in self._cell_picks:
+                if margin not in self._slopes:
+                    self._slopes[margin] = textured_depth_slope(ref, margin)
+                self._cell_picks[margin, n_more] = _steepest_in_cells(self._slopes[margin], n_more, margin)
+            u, v = self._cell_picks[margin, n_more]
             us.append(u)
             vs.append(v)
         u, v = torch.cat(us)[:count], torch.cat(vs)[:count]
@@ -229,12 +242,12 @@ class WarpingTerm(TrackingTerm):
             dirs = pixel_directions(ref.camera, pu.float(), pv.float())  # (N, P, 3)
             on_plane = dirs * (plane_d[:, None] / (dirs * normal[:, None]).sum(-1).clamp_max(-1e-6))[..., None]
             measured_z = ref.depth[pv, pu]
-            measured = dirs * measured_z[..., None]
+            measured = (dirs * measured_z[..., None]).permute(2, 0, 1).contiguous()  # (3, N, P)
             if depth_motion is not None:
-                measured = measured @ rotation.T + translation
+                measured = transform_points(rotation, translation, measured)
             intensity = ref.intensity_with_gradients[0, pv, pu]
             patches.append({
-                "plane_points": on_plane,
+                "plane_points": on_plane.permute(2, 0, 1).contiguous(),  # (3, N, P)
                 "measured_points": measured,
                 "measured_valid": (measured_z > 0).all(-1),
                 "colour": ref.color[pv, pu],
@@ -262,7 +275,7 @@ class WarpingTerm(TrackingTerm):
         out: dict[str, torch.Tensor] = {}
         if self._kp is not None:
             points, target, sigma = self._kp
-            u, v, z = project(self._frame.camera, points @ rotation.T + translation)
+            u, v, z = project_xyz(self._frame.camera, *transform_points(rotation, translation, points))
             if "kp" in self.enabled:
                 # In units of each keypoint's localisation sigma, so coarse pyramid levels count less.
                 distance = torch.sqrt((u - target[:, 0]) ** 2 + (v - target[:, 1]) ** 2 + 1e-12) / sigma
@@ -296,24 +309,24 @@ class WarpingTerm(TrackingTerm):
         """
         frame = self._frame
         h, w = frame.depth.shape
-        moved_plane = patch["plane_points"] @ rotation.T + translation
-        u, v, z = project(frame.camera, moved_plane)  # (N, P)
+        moved_plane = transform_points(rotation, translation, patch["plane_points"])
+        u, v, z = project_xyz(frame.camera, *moved_plane)  # (N, P)
         inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
         grid = pixel_grid(u, v, w, h)
-        moved_measured = patch["measured_points"] @ rotation.T + translation
+        moved_measured = transform_points(rotation, translation, patch["measured_points"])
         depth_grid = grid
         if self._depth_from_colour is not None or self._reference_depth_apart:
             # The measured points left the colour pixels' rays (the reference's depth camera was
             # elsewhere): each is compared with the depth at its own pixel in the depth camera.
             if self._depth_from_colour is not None:
                 to_depth = self._depth_from_colour
-                moved_measured = moved_measured @ to_depth[:3, :3].T + to_depth[:3, 3]
-            depth_u, depth_v, _ = project(frame.camera, moved_measured)
+                moved_measured = transform_points(to_depth[:3, :3], to_depth[:3, 3], moved_measured)
+            depth_u, depth_v, _ = project_xyz(frame.camera, *moved_measured)
             depth_grid = pixel_grid(depth_u, depth_v, w, h)
         # Depth, validity (a blend with a missing pixel is no measurement) and depth slopes.
         seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, depth_grid, u.shape)
         if "consistent" not in patch:
-            moved_z = moved_measured[..., 2]
+            moved_z = moved_measured[2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
             patch["consistent"] = (agree & patch["measured_valid"] & (seen_valid > 0.999).all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
@@ -326,7 +339,7 @@ class WarpingTerm(TrackingTerm):
         colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.u.shape).movedim(0, -1)
         rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), warped.visible)
         depth = patch_dissimilarity(
-            (warped.moved_measured[..., 2] / scale)[..., None], (warped.seen_depth / scale)[..., None],
+            (warped.moved_measured[2] / scale)[..., None], (warped.seen_depth / scale)[..., None],
             self.cfg.ssim_alpha, _DEPTH_C1, _DEPTH_C2,
         )
         return rgb, masked_mean(depth, warped.visible)
@@ -347,13 +360,13 @@ class WarpingTerm(TrackingTerm):
         parts = []
         if self._kp is not None and "kp" in self.enabled:
             points, target, sigma = self._kp
-            moved = points @ rotation.T + translation
-            u, v, z = project(camera, moved)
+            moved = transform_points(rotation, translation, points)
+            u, v, z = project_xyz(camera, *moved)
             scale = sigma * self.cfg.gn_sigma_kp_px
             rows = None
             if jacobian:  # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1)
                 unit = image_jacobian(camera.fx, camera.fy, moved, self._unit_slopes[0], self._unit_slopes[1])
-                rows = (unit / scale[:, None]).reshape(-1, 6)
+                rows = (unit / scale).reshape(6, -1)
             parts.append(Linearisation(
                 torch.cat([(u - target[:, 0]) / scale, (v - target[:, 1]) / scale]), rows, self.cfg.gn_huber,
                 (z > 0).repeat(2),
@@ -374,14 +387,15 @@ class WarpingTerm(TrackingTerm):
                 sigma = self.cfg.gn_sigma_rgb
                 rows = None
                 if jacobians is not None:
-                    rows = (jacobians[0] - jacobians[0].mean(1, keepdim=True)).reshape(-1, 6) / sigma
+                    grey_rows = jacobians[:, 0]  # (6, N, P)
+                    rows = (grey_rows - grey_rows.mean(2, keepdim=True)).reshape(6, -1) / sigma
                 parts.append(Linearisation(residual.reshape(-1) / sigma, rows, self.cfg.gn_huber, visible))
             if depth:
                 moved = warped.moved_measured
                 scale = patch["scale"][:, None] * self.cfg.gn_sigma_depth
-                residual = (moved[..., 2] - warped.seen_depth) / scale
+                residual = (moved[2] - warped.seen_depth) / scale
                 rows = None
                 if jacobians is not None:
-                    rows = ((depth_jacobian(moved) - jacobians[-1]) / scale[..., None]).reshape(-1, 6)
+                    rows = ((depth_jacobian(moved) - jacobians[:, -1]) / scale).reshape(6, -1)
                 parts.append(Linearisation(residual.reshape(-1), rows, self.cfg.gn_huber, visible))
         return Linearisation.concatenate(parts)
