@@ -344,6 +344,12 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
     if config.warping.gn_patches < 1 or config.warping.n_patches < 1:
         raise ConfigError(f"{where}: warping.n_patches and warping.gn_patches must be >= 1, got "
                           f"{config.warping.n_patches} and {config.warping.gn_patches}")
+    if config.features.retry_max_keypoints < 0:
+        raise ConfigError(f"{where}: features.retry_max_keypoints must be >= 0 (0 = no retry), got "
+                          f"{config.features.retry_max_keypoints}")
+    if not 1 <= config.features.retry_orb_fast_threshold <= 255:
+        raise ConfigError(f"{where}: features.retry_orb_fast_threshold must be in [1, 255] (a FAST grey-level "
+                          f"difference), got {config.features.retry_orb_fast_threshold}")
     if config.tracking.gauss_newton_iterations < 0:
         raise ConfigError(f"{where}: tracking.gauss_newton_iterations must be >= 0, got "
                           f"{config.tracking.gauss_newton_iterations}")
