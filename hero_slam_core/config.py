@@ -333,35 +333,28 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
         raise ConfigError(f"{where}: warping.patch_sizes must be odd sizes >= 3, got {config.warping.patch_sizes}")
     if config.warping.gn_patch_size < 3 or config.warping.gn_patch_size % 2 == 0:
         raise ConfigError(f"{where}: warping.gn_patch_size must be an odd size >= 3, got {config.warping.gn_patch_size}")
-    if config.warping.max_keypoint_patches is not None and config.warping.max_keypoint_patches < 0:
-        raise ConfigError(f"{where}: warping.max_keypoint_patches must be >= 0 (or null: no limit), got "
-                          f"{config.warping.max_keypoint_patches}")
-    if config.warping.patch_stride < 1:
-        raise ConfigError(f"{where}: warping.patch_stride must be >= 1 pixel, got {config.warping.patch_stride}")
-    if not 0 <= config.warping.grey_blur_px <= 10:
-        raise ConfigError(f"{where}: warping.grey_blur_px must be in [0, 10] pixels (0 = no blur), got "
-                          f"{config.warping.grey_blur_px}")
-    if config.warping.gn_patches < 1 or config.warping.n_patches < 1:
-        raise ConfigError(f"{where}: warping.n_patches and warping.gn_patches must be >= 1, got "
-                          f"{config.warping.n_patches} and {config.warping.gn_patches}")
-    if config.features.retry_max_keypoints < 0:
-        raise ConfigError(f"{where}: features.retry_max_keypoints must be >= 0 (0 = no retry), got "
-                          f"{config.features.retry_max_keypoints}")
-    if not 1 <= config.features.retry_orb_fast_threshold <= 255:
-        raise ConfigError(f"{where}: features.retry_orb_fast_threshold must be in [1, 255] (a FAST grey-level "
-                          f"difference), got {config.features.retry_orb_fast_threshold}")
-    if config.tracking.gauss_newton_iterations < 0:
-        raise ConfigError(f"{where}: tracking.gauss_newton_iterations must be >= 0, got "
-                          f"{config.tracking.gauss_newton_iterations}")
-    if not 0 <= config.tracking.min_inlier_spread <= 1:
-        raise ConfigError(f"{where}: tracking.min_inlier_spread must be in [0, 1] (a share of an evenly "
-                          f"covered image's spread; 0 = off), got {config.tracking.min_inlier_spread}")
-    if not 0 < config.tracking.reference_keep_inliers <= 1:
-        raise ConfigError(f"{where}: tracking.reference_keep_inliers must be in (0, 1] (1 = frame to frame), got "
-                          f"{config.tracking.reference_keep_inliers}")
-    for key in ("gn_sigma_rgb", "gn_sigma_depth", "gn_sigma_kp_px", "gn_huber"):
-        if not getattr(config.warping, key) > 0:
-            raise ConfigError(f"{where}: warping.{key} must be > 0, got {getattr(config.warping, key)}")
+    w, t, f = config.warping, config.tracking, config.features
+    rules = [  # (key, value, holds, what it must be)
+        ("warping.max_keypoint_patches", w.max_keypoint_patches,
+         w.max_keypoint_patches is None or w.max_keypoint_patches >= 0, ">= 0 (or null: no limit)"),
+        ("warping.patch_stride", w.patch_stride, w.patch_stride >= 1, ">= 1 pixel"),
+        ("warping.grey_blur_px", w.grey_blur_px, 0 <= w.grey_blur_px <= 10, "in [0, 10] pixels (0 = no blur)"),
+        ("warping.n_patches and warping.gn_patches", f"{w.n_patches} and {w.gn_patches}",
+         w.gn_patches >= 1 and w.n_patches >= 1, ">= 1"),
+        ("features.retry_max_keypoints", f.retry_max_keypoints, f.retry_max_keypoints >= 0, ">= 0 (0 = no retry)"),
+        ("features.retry_orb_fast_threshold", f.retry_orb_fast_threshold, 1 <= f.retry_orb_fast_threshold <= 255,
+         "in [1, 255] (a FAST grey-level difference)"),
+        ("tracking.gauss_newton_iterations", t.gauss_newton_iterations, t.gauss_newton_iterations >= 0, ">= 0"),
+        ("tracking.min_inlier_spread", t.min_inlier_spread, 0 <= t.min_inlier_spread <= 1,
+         "in [0, 1] (a share of an evenly covered image's spread; 0 = off)"),
+        ("tracking.reference_keep_inliers", t.reference_keep_inliers, 0 < t.reference_keep_inliers <= 1,
+         "in (0, 1] (1 = frame to frame)"),
+        *((f"warping.{key}", getattr(w, key), getattr(w, key) > 0, "> 0")
+          for key in ("gn_sigma_rgb", "gn_sigma_depth", "gn_sigma_kp_px", "gn_huber")),
+    ]
+    for key, value, holds, rule in rules:
+        if not holds:
+            raise ConfigError(f"{where}: {key} must be {rule}, got {value}")
 
 
 def from_dict(cls: type, data: dict[str, Any], where: str = "config", prefix: str = "") -> Any:
