@@ -64,21 +64,6 @@ def test_wrong_types_are_named(tmp_path, text, key):
         load_config([bad])
 
 
-@pytest.mark.parametrize(
-    "text, message",
-    [
-        ("features:\n  retry_max_keypoints: -1\n", r"features\.retry_max_keypoints must be >= 0"),
-        ("features:\n  retry_orb_fast_threshold: 0\n", r"features\.retry_orb_fast_threshold must be in \[1, 255\]"),
-        ("features:\n  retry_orb_fast_threshold: 300\n", r"features\.retry_orb_fast_threshold must be in \[1, 255\]"),
-    ],
-)
-def test_out_of_range_values_are_named(tmp_path, text, message):
-    bad = tmp_path / "bad.yaml"
-    bad.write_text(text)
-    with pytest.raises(ConfigError, match=message):
-        load_config([bad])
-
-
 def test_null_is_accepted_where_a_setting_may_be_none(tmp_path):
     f = tmp_path / "ok.yaml"
     f.write_text("warping:\n  max_keypoint_patches: null\n")

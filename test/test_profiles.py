@@ -89,6 +89,9 @@ def test_feature_metric_profile_overrides_the_cpu_budget_it_stacks_on():
     ("tracking:\n  min_inlier_spread: -1.0\n", "tracking.min_inlier_spread must be in [0, 1]"),
     ("tracking:\n  min_inlier_spread: 2.0\n", "tracking.min_inlier_spread must be in [0, 1]"),
     ("warping:\n  gn_patches: 0\n", "warping.gn_patches must be >= 1"),
+    ("features:\n  retry_max_keypoints: -1\n", "features.retry_max_keypoints must be >= 0"),
+    ("features:\n  retry_orb_fast_threshold: 0\n", "features.retry_orb_fast_threshold must be in [1, 255]"),
+    ("features:\n  retry_orb_fast_threshold: 300\n", "features.retry_orb_fast_threshold must be in [1, 255]"),
 ])
 def test_invalid_choices_are_config_errors_naming_key_and_file(tmp_path, text, key):
     path = tmp_path / "mine.yaml"
