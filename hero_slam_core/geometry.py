@@ -279,16 +279,12 @@ def backproject(camera: PinholeCamera, u: torch.Tensor, v: torch.Tensor, depth: 
     return pixel_directions(camera, u, v) * depth[..., None]
 
 
-def project(camera: PinholeCamera, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Camera-frame points (..., 3) -> pixel u, v and depth z (z clamped away from 0)."""
-    return project_xyz(camera, points[..., 0], points[..., 1], points[..., 2])
-
-
 def project_xyz(
     camera: PinholeCamera, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`project` of points given as coordinate arrays: ``project_xyz(camera, *points)``
-    of channel-first points (3, ...), whose coordinates are contiguous arrays."""
+    """Camera-frame points given by their coordinates -> pixel u, v and depth z (z clamped
+    away from 0 for the division): ``project_xyz(camera, *points)`` of channel-first points
+    (3, ...), whose coordinates are contiguous arrays."""
     safe_z = z.masked_fill(z.abs() < 1e-6, 1e-6)
     return camera.fx * x / safe_z + camera.cx, camera.fy * y / safe_z + camera.cy, z
 

@@ -14,7 +14,6 @@ from hero_slam_core.geometry import (
     orthonormalise,
     params_from_pose,
     pose_from_params,
-    project,
     project_xyz,
     se3_exp,
     se3_log,
@@ -97,7 +96,7 @@ def test_project_inverts_backproject():
     v = torch.tensor([0.0, 300.25, 479.0])
     depth = torch.tensor([0.5, 2.0, 4.0])
     points = backproject(cam, u, v, depth)
-    pu, pv, z = project(cam, points)
+    pu, pv, z = project_xyz(cam, *points.unbind(-1))
     assert torch.allclose(pu, u) and torch.allclose(pv, v) and torch.allclose(z, depth)
     # Optical frame: +x right, +y down.
     assert points[0, 0] < 0 and points[0, 1] < 0
@@ -184,6 +183,3 @@ def test_transform_points_is_r_x_plus_t_of_channel_first_points():
     moved = transform_points(pose[:3, :3], pose[:3, 3], points.permute(2, 0, 1).contiguous())
     assert moved.shape == (3, 5, 7)
     assert torch.allclose(moved.permute(1, 2, 0), points @ pose[:3, :3].T + pose[:3, 3], atol=1e-12)
-    cam = PinholeCamera(500.0, 510.0, 320.0, 240.0, 640, 480)
-    for first, second in zip(project_xyz(cam, *moved), project(cam, moved.permute(1, 2, 0))):
-        assert torch.equal(first, second)
