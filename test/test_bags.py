@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,23 @@ def test_round_trip_of_the_synthetic_room(room, tmp_path, storage, encoding, tol
     assert info["custom_data"]["hero_slam.dataset"] == "synthetic"
     assert info["custom_data"]["hero_slam.depth_encoding"] == encoding
     assert "hero_slam.converter_version" in info["custom_data"]
+    # Jazzy's rosbag2 (0.26) reads metadata version 9, whose offered QoS is a list of policies by
+    # name (a YAML string of numbers up to version 8, all Humble and Iron read).
+    assert info["version"] == 9
+    offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+               for t in info["topics_with_message_count"]}
+    assert offered[topics.color][0]["reliability"] == "best_effort"
+    assert offered[topics.tf_static][0]["durability"] == "transient_local"
+    if storage == "sqlite3":  # the schema Jazzy's sqlite3 plugin creates and reads: version 4
+        with sqlite3.connect(bag / info["relative_file_paths"][0]) as db:
+            assert db.execute("SELECT schema_version FROM schema").fetchone()[0] == 4
+            columns = {row[1] for row in db.execute("PRAGMA table_info(topics)")}
+        assert {"offered_qos_profiles", "type_description_hash"} <= columns
+    else:  # an MCAP file of the ros2 profile, ROS 2 message definitions as schemas
+        start = (bag / info["relative_file_paths"][0]).read_bytes()[:64]
+        # magic, then the header record: opcode 1, its length (8 bytes), the profile (4 + n bytes)
+        assert start[:9] == b"\x89MCAP0\r\n\x01"
+        assert start[21:21 + int.from_bytes(start[17:21], "little")] == b"ros2"
 
     sequence = BagSequence(bag)  # our reader gives back the source frames
     assert sequence.camera == room.camera and sequence.config_name == "synthetic"
