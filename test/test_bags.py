@@ -111,6 +111,7 @@ def test_round_trip_of_the_synthetic_room(room, tmp_path, storage, encoding, tol
     assert info["custom_data"]["hero_slam.dataset"] == "synthetic"
     assert info["custom_data"]["hero_slam.depth_encoding"] == encoding
     assert "hero_slam.converter_version" in info["custom_data"]
+    assert "hero_slam.end_s" not in info["custom_data"]  # no --end: to the last frame (not "None")
     # Jazzy's rosbag2 (0.26) reads metadata version 9, whose offered QoS is a list of policies by
     # name (a YAML string of numbers up to version 8, all Humble and Iron read).
     assert info["version"] == 9
@@ -190,6 +191,7 @@ def test_start_end_seconds_interval_and_the_cli(room, tmp_path, capsys):
     np.testing.assert_allclose(BagSequence(out).timestamps, kept)
     info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
     assert info["hero_slam.interval"] == "2" and info["hero_slam.source_path"] == str(room.root.resolve())
+    assert (info["hero_slam.start_s"], info["hero_slam.end_s"]) == ("0.1", "0.3")
 
     # An existing output is refused (and left alone) unless --overwrite.
     before = sorted(p.name for p in out.iterdir())

@@ -138,7 +138,7 @@ def convert_sequence(
         with Writer(partial, version=9, storage_plugin=STORAGES[storage]) as writer:
             meta = {"converter_version": converter_version(), "depth_encoding": depth_encoding,
                     "images": "raw" if raw_images else "undistorted", "start_s": repr(start_s),
-                    "end_s": repr(end_s), **(source or {})}
+                    **({"end_s": repr(end_s)} if end_s is not None else {}), **(source or {})}
             for key, value in meta.items():
                 writer.set_custom_data(METADATA_PREFIX + key, str(value))
             has_truth = sequence.gt_poses is not None
