@@ -106,6 +106,17 @@ class PreparedFrame:
 
 
 @dataclass
+class _TrackOutcome:
+    """What :meth:`Slam._track` found for one frame."""
+
+    result: TrackingResult
+    message: str  # relocalisation or retry, for the log ("" when tracked plainly)
+    against: int | None  # frame id of the view the warping losses compared against
+    features: FrameFeatures | None  # the frame's own, or the denser ones a retry kept it with
+    anchor: PosedView | None = None  # the keyframe it was relocalised against
+
+
+@dataclass
 class _TrackedFrame:
     timestamp: float
     reference: int  # frame id of the keyframe the pose is relative to
@@ -161,6 +172,8 @@ class Slam:
             self._reference: PosedView | None = None
             self._reference_support: int | None = None  # inliers of the first frame tracked against it
             self._supported: PosedView | None = None  # newest frame that kept the reference
+            # The keyframe the reference was relocalised against (None: it was tracked).
+            self._reference_anchor: PosedView | None = None
             self._latest: PosedView | None = None  # newest tracked (not lost) frame
             self.relocaliser = (
                 Relocaliser(self.association, self.cfg.tracking.relocalisation_keyframes,
@@ -280,7 +293,8 @@ class Slam:
                                timings_ms={"map_ms": init_ms})
 
         start = time.perf_counter()
-        result, message, tracked_against, features = self._track(device_frame, features)
+        outcome = self._track(device_frame, features)
+        result, message, features = outcome.result, outcome.message, outcome.features
         device_frame.release_depth_lookups()
         track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
@@ -300,8 +314,8 @@ class Slam:
         else:
             self._retry_failed = False
             if features is not None:
-                self._keep_reference(device_frame, frame, features, result.pose, is_keyframe, tracked_against,
-                                     result.inliers or 0)
+                self._keep_reference(device_frame, frame, features, result.pose, is_keyframe, outcome.against,
+                                     result.inliers or 0, outcome.anchor)
         map_ms = 0.0
         if is_keyframe or run_mapping:
             if is_keyframe:
@@ -321,14 +335,13 @@ class Slam:
             timings_ms={"track_ms": track_ms, "map_ms": map_ms}, message=message,
         )
 
-    def _track(self, frame: DeviceFrame, features) -> tuple[TrackingResult, str, int | None, FrameFeatures | None]:
-        """Track from the motion-model and feature-based candidates; relocalise when lost.
-
-        Also returns the frame id of the view the warping losses compared against (None: none)
-        and the frame's features (denser ones when a retry with them kept it tracked)."""
+    def _track(self, frame: DeviceFrame, features) -> _TrackOutcome:
+        """Track from the motion-model and feature-based candidates; relocalise when lost."""
         association = None
         if features is not None and self._reference is not None:
             association = self.association.associate(self._reference, features)
+            if self._reference_anchor is not None:
+                association = self._better_supported(association, self._reference_anchor, features)
         candidates = []
         if association is not None and association.pose is not None:
             candidates.append(association.pose)
@@ -345,7 +358,7 @@ class Slam:
         result = self.tracker.track(frame, candidates, self._context(association, features, depth_motion))
         against = association.view.frame_id if association is not None else None
         if result.state == "ok" or self.relocaliser is None:
-            return result, "", against, features
+            return _TrackOutcome(result, "", against, features)
         # Weak or lost: a recent keyframe may explain this frame better than the reference does
         # (a jump back to a known place, or the reference was a poor one), or the newest tracked
         # frame may (fast motion took the camera away from an older reference).
@@ -365,7 +378,7 @@ class Slam:
                 self.relocalisations += 1
                 kind = "frame" if newer else "keyframe"
                 message = f"relocalised against {kind} {found.view.frame_id} ({retry.inliers} inliers)"
-                return retry, message, found.view.frame_id, features
+                return _TrackOutcome(retry, message, found.view.frame_id, features, None if newer else found.view)
         if result.state == "lost" and self._latest is not None and not self._retry_failed:
             # Denser keypoints in this frame and the newest tracked one; a failed retry (about
             # 70 ms on 2 cores) is not repeated until a frame is tracked again.
@@ -377,8 +390,20 @@ class Slam:
                 if retry.state != "lost":
                     self.dense_retries += 1
                     message = f"tracked with denser keypoints against frame {found.view.frame_id} ({retry.inliers} inliers)"
-                    return retry, message, found.view.frame_id, dense_features
-        return result, "tracking lost" if result.state == "lost" else "", against, features
+                    return _TrackOutcome(retry, message, found.view.frame_id, dense_features)
+        return _TrackOutcome(result, "tracking lost" if result.state == "lost" else "", against, features)
+
+    def _better_supported(self, association: Association, anchor: PosedView, features) -> Association:
+        """The association with the reference or with the keyframe the reference was relocalised
+        against, whichever verifies more inliers: a frame relocalised by a few inliers may be a
+        poor one (motion blur leaves few, misplaced corners) whose wrong matches still verify,
+        while the keyframe that placed it is seen well from the frames after it."""
+        other = self.association.associate(anchor, features)
+        if other.pose is None:
+            return association
+        if association.pose is None or other.correspondences.n_inliers > association.correspondences.n_inliers:
+            return other
+        return association
 
     def _newest_views(self) -> list[PosedView]:
         """The newest tracked frame and the newest that kept the reference (often the same):
@@ -418,12 +443,12 @@ class Slam:
 
     def _keep_reference(
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
-        tracked_against: int | None, inliers: int = 0,
+        tracked_against: int | None, inliers: int = 0, anchor: PosedView | None = None,
     ) -> None:
         """Choose the reference (below) and free the lookup planes of frames that are neither
         the reference nor its successor (keyframes kept for relocalisation hold many frames)."""
         held = [view.frame for view in (self._reference, self._supported) if view is not None] + [frame]
-        self._choose_reference(frame, raw, features, pose, keyframe, tracked_against, inliers)
+        self._choose_reference(frame, raw, features, pose, keyframe, tracked_against, inliers, anchor)
         kept = {id(view.frame) for view in (self._reference, self._supported) if view is not None}
         for candidate in held:
             if id(candidate) not in kept:
@@ -431,15 +456,16 @@ class Slam:
 
     def _choose_reference(
         self, frame: DeviceFrame, raw: Frame, features, pose: torch.Tensor, keyframe: bool,
-        tracked_against: int | None, inliers: int,
+        tracked_against: int | None, inliers: int, anchor: PosedView | None,
     ) -> None:
         """Keep the reference while this frame still shares enough verified matches with it.
 
         Once a frame falls below, the newest frame that still had that support becomes the
         reference (its pose is the better one: the frame that fell below is already seen from
         further away), or this frame when there is none. A frame relocalised against one of the
-        newest frames makes that frame the reference, for the same reason. Keyframes also serve
-        relocalisation.
+        newest frames makes that frame the reference, for the same reason; one relocalised
+        against a keyframe becomes the reference with that keyframe as its ``anchor``, which the
+        frames after it also try (:meth:`_better_supported`). Keyframes also serve relocalisation.
         """
         compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
         view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
@@ -456,12 +482,17 @@ class Slam:
                 self._supported = view
                 return
             if self._supported is not None:
-                self._reference, self._reference_support, self._supported = self._supported, None, None
+                self._set_reference(self._supported, None, None)
                 return
         if not against_reference and newer is not None:
-            self._reference, self._reference_support, self._supported = newer, inliers, view
+            self._set_reference(newer, inliers, view)
             return
-        self._reference, self._reference_support, self._supported = view, None, None
+        self._set_reference(view, None, None, anchor)
+
+    def _set_reference(self, view: PosedView, support: int | None, supported: PosedView | None,
+                       anchor: PosedView | None = None) -> None:
+        self._reference, self._reference_support, self._supported = view, support, supported
+        self._reference_anchor = anchor
 
     def _remember(self, pose: torch.Tensor, timestamp: float) -> None:
         """The motion model's last two poses and their stamps."""
