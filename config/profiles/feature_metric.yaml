@@ -1,9 +1,9 @@
 # Warping losses only, no field and no mapping: the live CPU tracker (target: 30 fps at
 # 640x480 on 2 cores). Levenberg-Marquardt steps on the warping residuals refine the verified
 # keypoint pose (first-order steps barely moved it); one loss evaluation then scores the frame.
-# Three steps, for the time: over 33 semireal cells four are lower in 23 and higher in 7
-# (geometric mean of the ATE ratios 0.922; dev-fr2desk every 5th frame 0.084 -> 0.081 cm) at
-# 1.046x the time per frame, two are worse (1.139).
+# Three steps, for the time: over 33 semireal cells four are lower in 23 and higher in 8
+# (geometric mean of the ATE ratios 0.956; dev-fr2desk every 5th frame 0.084 -> 0.081 cm) at
+# 1.04-1.08x the time per frame, two are worse (1.139).
 # Small tensors run faster on one thread than split across two.
 threads: 1
 tracking:
