@@ -83,7 +83,13 @@ class FeatureAssociation:
     def associate(
         self, view: PosedView, features: FrameFeatures, min_inliers: int | None = None, front_end: FrontEnd | None = None,
     ) -> Association:
-        matches = (front_end or self.front_end).match(view.features, features)
+        return self.verify(view, features, self.match(view, features, front_end), min_inliers)
+
+    def match(self, view: PosedView, features: FrameFeatures, front_end: FrontEnd | None = None) -> np.ndarray:
+        return (front_end or self.front_end).match(view.features, features)
+
+    def verify(self, view: PosedView, features: FrameFeatures, matches: np.ndarray, min_inliers: int | None = None
+               ) -> Association:
         corr = verify_matches(
             view.features, features, matches, view.depth, view.frame.camera,
             threshold_px=self.cfg.ransac_threshold_px, iterations=self.cfg.ransac_iterations,
@@ -95,6 +101,12 @@ class FeatureAssociation:
             relative = torch.as_tensor(np.linalg.inv(corr.relative), dtype=view.pose.dtype, device=view.pose.device)
             pose = view.pose @ relative
         return Association(view, corr, pose)
+
+
+# Keyframes verified per relocalisation, those with the most raw matches: a match and a
+# verification cost about 1.4 ms each, and with four the 33 semireal cells track exactly as
+# with all ten verified (fast seed 4 every 5th frame: 7-18 ms less per relocalised frame).
+_VERIFIED_KEYFRAMES = 4
 
 
 class Relocaliser:
@@ -117,14 +129,16 @@ class Relocaliser:
         """Verified associations to stored keyframes and to ``recent`` tracked frames, most
         inliers first. Recent frames (the tracker's newest, which under fast motion may still
         overlap a frame that its older reference no longer does) need only the tracking
-        threshold of verified matches, keyframes the stricter relocalisation one."""
+        threshold of verified matches, keyframes the stricter relocalisation one; of the
+        keyframes only the few with the most raw matches are verified."""
         found, tried = [], {exclude}
-        tries = [(view, None) for view in recent] + [(view, self.min_inliers) for view in reversed(self.views)]
-        for view, min_inliers in tries:
-            if view.frame_id in tried:
-                continue
-            tried.add(view.frame_id)
-            association = self.association.associate(view, features, min_inliers=min_inliers)
-            if association.pose is not None:
-                found.append(association)
-        return sorted(found, key=lambda a: -a.correspondences.n_inliers)
+        for view in recent:
+            if view.frame_id not in tried:
+                tried.add(view.frame_id)
+                found.append(self.association.associate(view, features))
+        keyframes = [view for view in reversed(self.views) if view.frame_id not in tried]
+        matched = [(view, self.association.match(view, features)) for view in keyframes]
+        matched.sort(key=lambda pair: -len(pair[1]))
+        for view, matches in matched[:_VERIFIED_KEYFRAMES]:
+            found.append(self.association.verify(view, features, matches, self.min_inliers))
+        return sorted((a for a in found if a.pose is not None), key=lambda a: -a.correspondences.n_inliers)
