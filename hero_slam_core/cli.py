@@ -127,6 +127,9 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--reliable", action="store_true",
                       help="publish every topic reliable (recorded camera topics are best effort)")
 
+    info = sub.add_parser("info", help="summary of a rosbag2: files, duration, topics, QoS (as ros2 bag info)")
+    info.add_argument("bag", type=Path)
+
     ev = sub.add_parser("eval", help="ATE and RPE of an estimate against ground truth (TUM format)")
     ev.add_argument("gt", type=Path)
     ev.add_argument("est", type=Path)
@@ -206,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
             return _convert(args)
         if args.command == "replay":
             return _replay(args)
+        if args.command == "info":
+            from .bags.info import bag_info
+
+            print(bag_info(args.bag))
+            return 0
         if args.command == "demo":
             from .datasets.synthetic import ensure_sequence
 

@@ -225,6 +225,31 @@ def test_a_failed_conversion_leaves_nothing_and_keeps_an_old_bag(room, tmp_path)
 
 
 @pytest.mark.slow
+def test_info_summarises_a_bag_as_ros2_bag_info_does(room, tmp_path, capsys):
+    bag = tmp_path / "info_bag"
+    convert_sequence(room, bag, storage="mcap", progress=False, source={"dataset": "synthetic"})
+    assert cli.main(["info", str(bag)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    fields = {line[:19].strip(): line[19:] for line in lines if line[:19].strip()}
+    assert fields["Files:"] == "info_bag.mcap" and fields["Storage id:"] == "mcap"
+    assert fields["Metadata version:"] == "9"
+    last = room.timestamps[-1] + max(f.depth_offset for f in room)  # the last message: a depth image
+    assert float(fields["Duration:"].rstrip("s")) == pytest.approx(last - room.timestamps[0], abs=1e-6)
+    topics = [line.strip() for line in lines if "Topic: " in line]
+    assert len(topics) == 6  # colour, depth, camera_info, ground truth, /tf, /tf_static
+    n = len(room)
+    assert (f"Topic: /camera/color/image_raw | Type: sensor_msgs/msg/Image | Count: {n} | "
+            "Serialization Format: cdr | QoS: best_effort, volatile, depth 5") in topics
+    assert any(t.startswith("Topic: /tf_static ") and "Count: 1 " in t and "transient_local" in t for t in topics)
+    assert int(fields["Messages:"]) == 5 * n + 1
+    assert "hero_slam.dataset: synthetic" in "\n".join(lines)
+
+    assert cli.main(["info", str(tmp_path / "missing")]) == 2
+    assert "bag not found" in capsys.readouterr().err
+    assert cli.main(["info", str(tmp_path)]) == 2
+    assert "not a rosbag2 folder" in capsys.readouterr().err
+
+
 def test_run_on_the_bag_gives_the_dataset_run_trajectory(room, tmp_path, capsys):
     """32FC1 depth is lossless, so the frames and the trajectory are the same. (16UC1's millimetre
     rounding moves depth by up to 0.5 mm: 0.004 mm of trajectory on a semireal TUM sequence, but
