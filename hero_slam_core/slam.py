@@ -465,7 +465,10 @@ class Slam:
         further away), or this frame when there is none. A frame relocalised against one of the
         newest frames makes that frame the reference, for the same reason; one relocalised
         against a keyframe becomes the reference with that keyframe as its ``anchor``, which the
-        frames after it also try (:meth:`_better_supported`). Keyframes also serve relocalisation.
+        frames after it also try (:meth:`_better_supported`). A frame tracked against the anchor
+        leaves both as they are: its pose is no better evidence than the relocalised frame's (a
+        frame whose pose is off would carry its error on as the reference). Keyframes also serve
+        relocalisation.
         """
         compensate = self.cfg.tracking.depth_time_compensation and frame.depth_offset != 0.0
         view = PosedView(frame, features, raw.depth, pose.detach(), self._last_arrival() if compensate else None)
@@ -473,6 +476,8 @@ class Slam:
         self._latest = view
         if keyframe:
             self.relocaliser.add(view)
+        if self._reference_anchor is not None and tracked_against == self._reference_anchor.frame_id:
+            return  # placed from the anchor: the reference stays
         keep = self.cfg.tracking.reference_keep_inliers
         against_reference = self._reference is not None and tracked_against == self._reference.frame_id
         if against_reference and keep < 1:

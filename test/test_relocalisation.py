@@ -136,8 +136,8 @@ def test_the_frame_after_a_blurred_relocalised_one_also_tries_the_keyframe_that_
     """The kidnapped camera's frame, blurred by 9 pixels, relocalises against keyframe 0 (152
     inliers) and becomes the reference; the sharp frame after it verifies more matches against
     that keyframe (238) than against the blurred frame (140), so it is tracked against the
-    keyframe and becomes the reference itself. Tracked against the blurred frame it was 0.44 cm
-    off."""
+    keyframe, which leaves the reference as it was. Tracked against the blurred frame it was
+    0.44 cm off."""
     slam = feature_metric_slam(room, **STRICT)
     placed = slam.process(motion_blurred(replay(room[2], 1000), 9))
     assert placed.message.startswith("relocalised against keyframe 0")
@@ -145,5 +145,5 @@ def test_the_frame_after_a_blurred_relocalised_one_also_tries_the_keyframe_that_
     after.timestamp = 1100.1
     result = slam.process(after)
     assert result.state == "ok" and result.inliers > 200
-    assert slam.reference_frame_id == 1001  # tracked against the keyframe, not the blurred reference
+    assert slam.reference_frame_id == 1000  # a frame placed from the anchor does not take over
     assert translation_error_cm(result.pose, room[3].gt_pose) < 0.25
