@@ -44,10 +44,14 @@ def _qos(connection) -> str:
     return f"{qos.reliability.name.lower()}, {qos.durability.name.lower()}, depth {qos.depth}"
 
 
+def _row(label: str, value) -> str:
+    return f"{label:<{_LABEL}}{value}"
+
+
 def _rows(label: str, lines: list[str]) -> list[str]:
     """``label`` before the first line, the others indented under it."""
     lines = lines or [""]
-    return [f"{label:<{_LABEL}}{lines[0]}"] + [" " * _LABEL + line for line in lines[1:]]
+    return [_row(label, lines[0])] + [_row("", line) for line in lines[1:]]
 
 
 def bag_info(path: Path) -> str:
@@ -63,15 +67,15 @@ def bag_info(path: Path) -> str:
         empty = reader.message_count == 0
         lines = _rows("Files:", files)
         lines += [
-            f"{'Bag size:':<{_LABEL}}{_size(size)}",
-            f"{'Storage id:':<{_LABEL}}{info.get('storage_identifier', '')}",
-            f"{'ROS Distro:':<{_LABEL}}{info.get('ros_distro', '')}",
-            f"{'Metadata version:':<{_LABEL}}{info.get('version', '')}",
-            f"{'Duration:':<{_LABEL}}{0 if empty else (end - start) / NS_PER_S:.9f}s",
+            _row("Bag size:", _size(size)),
+            _row("Storage id:", info.get("storage_identifier", "")),
+            _row("ROS Distro:", info.get("ros_distro", "")),
+            _row("Metadata version:", info.get("version", "")),
+            _row("Duration:", f"{0 if empty else (end - start) / NS_PER_S:.9f}s"),
         ]
         if not empty:
-            lines += [f"{'Start:':<{_LABEL}}{_stamp(start)}", f"{'End:':<{_LABEL}}{_stamp(end)}"]
-        lines.append(f"{'Messages:':<{_LABEL}}{reader.message_count}")
+            lines += [_row("Start:", _stamp(start)), _row("End:", _stamp(end))]
+        lines.append(_row("Messages:", reader.message_count))
         lines += _rows("Topic information:", [
             f"Topic: {c.topic} | Type: {c.msgtype} | Count: {c.msgcount} | "
             f"Serialization Format: {c.ext.serialization_format} | QoS: {_qos(c)}"
