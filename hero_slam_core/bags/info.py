@@ -12,10 +12,8 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from pathlib import Path
 
-import yaml
-
 from ..timestamps import NS_PER_S
-from .sequence import open_bag
+from .sequence import bag_metadata, open_bag
 
 _LABEL = 19  # width of ros2 bag info's labels ("Topic information: ")
 
@@ -59,7 +57,7 @@ def bag_info(path: Path) -> str:
     path = Path(path)
     reader = open_bag(path)
     try:
-        info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        info = bag_metadata(path)
         files = [str(name) for name in info.get("relative_file_paths") or []]
         size = sum((path / name).stat().st_size for name in files if (path / name).is_file())
         connections = sorted(reader.connections, key=lambda c: c.topic)

@@ -58,13 +58,18 @@ def open_bag(path: Path) -> Reader:
     return reader
 
 
-def bag_custom_data(path: Path) -> dict[str, str]:
-    """The converter's custom metadata (``hero_slam.*`` keys, prefix removed); {} for other bags."""
+def bag_metadata(path: Path) -> dict:
+    """metadata.yaml's ``rosbag2_bagfile_information`` mapping ({} when it cannot be read)."""
     try:
         info = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     except (OSError, yaml.YAMLError, KeyError, TypeError):
         return {}
-    custom = info.get("custom_data") or {}
+    return info if isinstance(info, dict) else {}
+
+
+def bag_custom_data(path: Path) -> dict[str, str]:
+    """The converter's custom metadata (``hero_slam.*`` keys, prefix removed); {} for other bags."""
+    custom = bag_metadata(path).get("custom_data") or {}
     return {k[len(METADATA_PREFIX):]: str(v) for k, v in custom.items() if str(k).startswith(METADATA_PREFIX)}
 
 
