@@ -58,7 +58,7 @@ def run_profile(path: Path, interval: int, profile: str, max_frames: int | None)
     result = ate(gt[0], gt[1], stamps, poses)
     return {
         "ate_cm": 100 * result.rmse, "failed": bool(result.failed), "frames": len(sequence), "states": states,
-        "track_ms": statistics.median(slam.timings["track_ms"]), "process_ms": statistics.median(process_ms),
+        "track_ms": float(np.median(slam.timings["track_ms"].values)), "process_ms": statistics.median(process_ms),
         "first_timestamp": float(stamps[0]),
     }
 

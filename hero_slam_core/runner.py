@@ -150,18 +150,17 @@ def write_outputs(
 
 
 def _timing_summary(slam: Slam, elapsed: float, mesh_s: float) -> dict:
-    def stats(values: list[float]) -> dict:
-        if not values:
+    def stats(values: np.ndarray) -> dict:
+        if not len(values):
             return {"count": 0}
-        arr = np.asarray(values)
-        return {"count": len(arr), "mean_ms": float(arr.mean()), "median_ms": float(np.median(arr)),
-                "total_s": float(arr.sum() / 1000)}
+        return {"count": len(values), "mean_ms": float(values.mean()), "median_ms": float(np.median(values)),
+                "total_s": float(values.sum() / 1000)}
 
-    mapping = slam.timings["map_ms"]
+    mapping = slam.timings["map_ms"].values
     return {
         "total_s": elapsed,
-        "initialisation_s": mapping[0] / 1000 if mapping else 0.0,
-        "tracking": stats(slam.timings["track_ms"]),
+        "initialisation_s": float(mapping[0]) / 1000 if len(mapping) else 0.0,
+        "tracking": stats(slam.timings["track_ms"].values),
         "mapping": stats(mapping[1:]),
         "mesh_extraction_s": mesh_s,
     }

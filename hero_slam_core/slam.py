@@ -34,6 +34,7 @@ from .mapping.export import MeshSource, keyframe_cloud
 from .mapping.map_builder import initialise_map, map_mesh
 from .mapping.mapper import Mapper
 from .parallel import in_background
+from .pose_log import GrowingArray, PoseLog
 from .tracking.correspondence import (
     Association,
     FeatureAssociation,
@@ -116,13 +117,6 @@ class _TrackOutcome:
     anchor: PosedView | None = None  # the keyframe it was relocalised against
 
 
-@dataclass
-class _TrackedFrame:
-    timestamp: float
-    reference: int  # frame id of the keyframe the pose is relative to
-    relative: np.ndarray  # reference^-1 @ pose at tracking time
-
-
 class Slam:
     """Neural implicit RGB-D SLAM on a stream of frames from one camera."""
 
@@ -180,8 +174,8 @@ class Slam:
                             self.cfg.tracking.relocalisation_min_inliers)
                 if self.association is not None else None
             )
-            self._frames: dict[int, _TrackedFrame] = {}
-            self._order: list[int] = []
+            self._poses = PoseLog()
+            self._keyframe_stamps: dict[int, float] = {}
             self._keyframe_poses: dict[int, np.ndarray] = {}  # refined by bundle adjustment
             self._tracked_keyframe_poses: dict[int, np.ndarray] = {}  # as tracked
             self._last_pose: torch.Tensor | None = None
@@ -193,7 +187,7 @@ class Slam:
             self._queue: queue.Queue | None = None
             self._worker: threading.Thread | None = None
             self._worker_error: BaseException | None = None
-            self.timings: dict[str, list[float]] = {"track_ms": [], "map_ms": []}
+            self.timings: dict[str, GrowingArray] = {"track_ms": GrowingArray(), "map_ms": GrowingArray()}
             self.relocalisations = 0
             self.dense_retries = 0  # lost frames kept tracked by the denser retry detector
             self._retry_failed = False  # since the last tracked frame
@@ -511,12 +505,11 @@ class Slam:
             if keyframe:
                 self._keyframe_poses[frame_id] = pose_np
                 self._tracked_keyframe_poses[frame_id] = pose_np
+                self._keyframe_stamps[frame_id] = timestamp
                 reference = frame_id
             else:
                 reference = self._last_keyframe_id
-            rel = np.linalg.inv(self._keyframe_poses[reference]) @ pose_np
-            self._frames[frame_id] = _TrackedFrame(timestamp, reference, rel)
-            self._order.append(frame_id)
+            self._poses.append(timestamp, reference, np.linalg.inv(self._keyframe_poses[reference]) @ pose_np)
             if keyframe:
                 self._last_keyframe_id = frame_id
 
@@ -557,27 +550,22 @@ class Slam:
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and camera-to-world poses (N, 4, 4) of every processed frame, BA-corrected."""
         with self._poses_lock:
-            order = list(self._order)
-            if not order:
-                return np.zeros(0), np.zeros((0, 4, 4))
-            frames = [self._frames[i] for i in order]
-            poses = np.stack([self._keyframe_poses[f.reference] @ f.relative for f in frames])
-        return np.array([f.timestamp for f in frames]), poses
+            return self._poses.trajectory(self._keyframe_poses)
 
     def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and refined poses (N, 4, 4) of the keyframes, in time order."""
         with self._poses_lock:
-            ids = sorted(self._keyframe_poses, key=lambda k: (self._frames[k].timestamp, k))
+            ids = sorted(self._keyframe_poses, key=lambda k: (self._keyframe_stamps[k], k))
             if not ids:
                 return np.zeros(0), np.zeros((0, 4, 4))
-            return (np.array([self._frames[k].timestamp for k in ids]),
+            return (np.array([self._keyframe_stamps[k] for k in ids]),
                     np.stack([self._keyframe_poses[k] for k in ids]))
 
     def newest_stamp(self) -> float | None:
         """Timestamp of the newest keyframe (None before the first)."""
         with self._poses_lock:
             newest = self._last_keyframe_id
-            return None if newest is None else self._frames[newest].timestamp
+            return None if newest is None else self._keyframe_stamps[newest]
 
     def correction(self) -> np.ndarray:
         """map_to_odom: refined @ inv(as tracked) of the newest keyframe (identity before the first)."""
