@@ -48,5 +48,6 @@ mapper:
     # The tracker's frame (its odom_frame): map_to_odom's child_frame_id. Read-only.
     odom_frame: odom
     # Folder for ~/save_mesh (mesh.ply), ~/save_cloud (cloud.ply) and, on shutdown, mesh.ply and
-    # keyframe_trajectory.txt (TUM); "" = no saving.
+    # keyframe_trajectory.txt (TUM); a map that a reset or a new camera ends is kept as
+    # mesh.segment1.ply and keyframe_trajectory.segment1.txt (then .segment2, ...); "" = no saving.
     save_dir: ""

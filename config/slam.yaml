@@ -77,7 +77,8 @@ tracker:
     on_time_jump: reset
     # A colour stamp this much (s) after the previous one starts a new trajectory.
     max_forward_jump_s: 10.0
-    # Write the trajectory (TUM format, atomically) here on shutdown; "" = do not.
+    # Write the trajectory (TUM format, atomically) here on shutdown; "" = do not. A reset or a
+    # new camera ends a trajectory: it is kept as <name>.segment1.txt, .segment2.txt, ...
     trajectory_path: ""
 mapper:
   ros__parameters:
@@ -96,5 +97,6 @@ mapper:
     # The tracker's frame (its odom_frame): map_to_odom's child_frame_id. Read-only.
     odom_frame: odom
     # Folder for ~/save_mesh (mesh.ply), ~/save_cloud (cloud.ply) and, on shutdown, mesh.ply and
-    # keyframe_trajectory.txt (TUM); "" = no saving.
+    # keyframe_trajectory.txt (TUM); a map that a reset or a new camera ends is kept as
+    # mesh.segment1.ply and keyframe_trajectory.segment1.txt (then .segment2, ...); "" = no saving.
     save_dir: ""

@@ -71,5 +71,6 @@ tracker:
     on_time_jump: reset
     # A colour stamp this much (s) after the previous one starts a new trajectory.
     max_forward_jump_s: 10.0
-    # Write the trajectory (TUM format, atomically) here on shutdown; "" = do not.
+    # Write the trajectory (TUM format, atomically) here on shutdown; "" = do not. A reset or a
+    # new camera ends a trajectory: it is kept as <name>.segment1.txt, .segment2.txt, ...
     trajectory_path: ""

@@ -552,6 +552,12 @@ class Slam:
         with self._poses_lock:
             return self._poses.trajectory(self._keyframe_poses)
 
+    @property
+    def frame_count(self) -> int:
+        """Frames in the trajectory (since the last reset)."""
+        with self._poses_lock:
+            return len(self._poses)
+
     def keyframe_trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and refined poses (N, 4, 4) of the keyframes, in time order."""
         with self._poses_lock:

@@ -63,7 +63,7 @@ from .conversions import (
 )
 from .mesh_markers import delete_all_markers, serialized_mesh_markers
 from .parameters import NodeParameters, Spec, core_config, core_specs, qos_profile
-from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes
+from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes, segment_path
 
 NODE_NAME = "mapper"
 MAX_MARKER_VERTICES = 60000  # RViz copes with TRIANGLE_LIST markers of this size
@@ -105,7 +105,8 @@ MAP_OUTPUT_SPECS: list[Spec] = [
     Spec("map_frame", "map", "frame of the mesh, the cloud and map_to_odom's parent", check=_not_empty),
     Spec("odom_frame", "odom", "the tracker's frame: map_to_odom's child", check=_not_empty),
     Spec("save_dir", "", "folder for save_mesh / save_cloud and, on shutdown, mesh.ply and "
-         "keyframe_trajectory.txt (TUM); empty = no saving", read_only=False),
+         "keyframe_trajectory.txt (TUM); a map a reset or a new camera ends is kept as mesh.segment1.ply "
+         "and keyframe_trajectory.segment1.txt, .segment2 ...; empty = no saving", read_only=False),
 ]
 MAPPER_SPECS = MAP_BUILDING_SPECS + MAP_OUTPUT_SPECS
 
@@ -183,6 +184,7 @@ class MapperNode(WorkerNode):
         self._last_publish = {"mesh": -math.inf, "cloud": -math.inf}
         self.mesh_chunks = 0
         self._correction: np.ndarray | None = None
+        self._segments = 0  # maps ended by a reset or a new camera, saved as segments
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
 
         if not shared:
@@ -406,6 +408,7 @@ class MapperNode(WorkerNode):
     def _apply_reset(self, generation: int) -> None:
         self._applied_generation = generation
         if self.builder is not None:
+            self.save_ended_map(self.builder, "reset")
             self.builder.reset()
         self._frame_index = 0
         self._correction = None
@@ -454,6 +457,7 @@ class MapperNode(WorkerNode):
         if self.builder is not None:
             self._warn("camera_changed", "camera_info changed: starting a new map")
             self.counters["resets"] += 1
+            self.save_ended_map(self.builder, "new camera")
             self.builder.reset()
             self._correction = None
             self._clear_outputs()
@@ -533,26 +537,41 @@ class MapperNode(WorkerNode):
 
     # ------------------------------------------------------------------ shutdown
     def _write_outputs(self) -> None:
-        """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty."""
+        self._save_map(self._view(), self._shutdown_logger())
+
+    def save_ended_map(self, view: MapView, why: str) -> None:
+        """Keep a map that a reset or a new camera is about to discard as the next numbered segment.
+
+        Called in the thread that resets it: the worker here, the track thread in the slam
+        executable (whose tracker owns the map)."""
+        if not self.params["save_dir"] or not len(view.keyframe_trajectory()[0]):
+            return
+        self._segments += 1
+        self.get_logger().info(f"the map ends ({why}): keeping it as segment {self._segments}")
+        self._save_map(view, self.get_logger(), self._segments)
+
+    def _save_map(self, view: MapView | None, log, segment: int | None = None) -> None:
+        """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty;
+        ``segment`` numbers the files of an ended map."""
         folder = self.params["save_dir"]
-        view = self._view()
         if not folder or view is None:
             return
         stamps, poses = view.keyframe_trajectory()
         if not len(stamps):
             return
-        log = self._shutdown_logger()
         folder = Path(folder).expanduser()
+        trajectory, mesh_path = folder / TRAJECTORY_FILE, folder / MESH_FILE
+        if segment is not None:
+            trajectory, mesh_path = segment_path(trajectory, segment), segment_path(mesh_path, segment)
         try:
-            write_tum_trajectory(folder / TRAJECTORY_FILE, stamps, poses)
-            log.info(f"wrote {len(stamps)} keyframe poses (TUM format) to {folder / TRAJECTORY_FILE}")
+            write_tum_trajectory(trajectory, stamps, poses)
+            log.info(f"wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")
             mesh = view.mesh(self.params["voxel"] or None)
             if len(mesh.faces):
-                write_mesh_ply(folder / MESH_FILE, mesh.vertices, mesh.faces,
-                               np.asarray(mesh.visual.vertex_colors)[:, :3])
-                log.info(f"wrote the mesh ({len(mesh.faces)} faces) to {folder / MESH_FILE}")
+                write_mesh_ply(mesh_path, mesh.vertices, mesh.faces, np.asarray(mesh.visual.vertex_colors)[:, :3])
+                log.info(f"wrote the mesh ({len(mesh.faces)} faces) to {mesh_path}")
             else:
-                log.info(f"the mesh is empty: {folder / MESH_FILE} not written")
+                log.info(f"the mesh is empty: {mesh_path} not written")
         except (OSError, UserError) as exc:
             log.error(f"cannot write the map into {folder}: {exc}")
 

@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from pathlib import Path
 from typing import Callable, Sequence
 
 import rclpy
@@ -22,6 +23,12 @@ from rclpy.signals import SignalHandlerOptions
 from hero_slam_core.errors import UserError
 
 WARNING_PERIOD_S = 5.0  # a repeated warning of one kind is logged at most this often (all are counted)
+
+
+def segment_path(path: str | Path, segment: int) -> Path:
+    """Where an output that a reset ended is kept: ``trajectory.txt`` -> ``trajectory.segment2.txt``."""
+    path = Path(path).expanduser()
+    return path.with_name(f"{path.stem}.segment{segment}{path.suffix}")
 
 
 class WarningLog:

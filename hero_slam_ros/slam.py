@@ -48,6 +48,7 @@ class SlamNodes:
     def __init__(self, tracker_overrides=None, mapper_overrides=None, **kwargs):
         self.tracker = TrackerNode(profile=DEFAULT_PROFILE, in_process_mapping=True,
                                    sibling_parameters=MAPPER_PARAMETERS,
+                                   on_trajectory_end=lambda slam, why: self.mapper.save_ended_map(slam, why),
                                    parameter_overrides=tracker_overrides or [], **kwargs)
         try:
             self.mapper = MapperNode(shared_map=lambda: self.tracker.slam, on_reset=self.tracker.request_reset,

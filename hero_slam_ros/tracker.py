@@ -34,7 +34,7 @@ import time
 import traceback
 from collections import Counter, deque
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TransformStamped
@@ -76,7 +76,7 @@ from .parameters import (
     core_specs,
     qos_profile,
 )
-from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes
+from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes, segment_path
 
 NODE_NAME = "tracker"
 TRUSTED_STATES = ("init", "ok", "weak")  # states whose pose goes to pose / transform / path
@@ -168,7 +168,8 @@ _TRACKER_SPECS: list[Spec] = [
          choices=("reset", "skip")),
     Spec("max_forward_jump_s", 10.0, "a colour stamp this much (s) after the previous one resets tracking",
          read_only=False, minimum=0.001),
-    Spec("trajectory_path", "", "write the trajectory (TUM format) here on shutdown; empty = do not",
+    Spec("trajectory_path", "", "write the trajectory (TUM format) here on shutdown, and each one a reset or "
+         "a new camera ends as <name>.segment1.txt, .segment2 ...; empty = do not",
          read_only=False),
 ]
 TRACKER_SPECS = tracker_specs("feature_metric")
@@ -214,11 +215,15 @@ class TrackerNode(WorkerNode):
     worker_join_s = 30.0
 
     def __init__(self, profile: str = "feature_metric", in_process_mapping: bool = False,
-                 sibling_parameters: Sequence[str] = (), **kwargs):
+                 sibling_parameters: Sequence[str] = (),
+                 on_trajectory_end: Callable[[Slam, str], None] | None = None, **kwargs):
         """``profile``: the default of the profile parameter. ``in_process_mapping`` (the slam
         node): the Slam maps in a background thread and keyframes stay in the process (no
         keyframe/* topics). ``sibling_parameters``: names another node of the process declares
-        (a ``-p`` override reaches every node of a process)."""
+        (a ``-p`` override reaches every node of a process). ``on_trajectory_end(slam, why)``:
+        called in the track thread before a reset or a new camera discards the Slam's
+        trajectory and map (the slam node's mapper saves that map)."""
+        self._on_trajectory_end = on_trajectory_end
         self._specs = tracker_specs(profile)
         self._in_process_mapping = in_process_mapping
         self._sibling_parameters = tuple(sibling_parameters)
@@ -263,6 +268,7 @@ class TrackerNode(WorkerNode):
         self._tracking_since: float | None = None
         self._slam: Slam | None = None
         self._applied_generation = 0
+        self._segments = 0  # trajectories ended by a reset or a new camera, written as segments
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
         self._path = Path()
         self._latency_ms: deque[float] = deque(maxlen=128)  # the last few seconds
@@ -580,6 +586,7 @@ class TrackerNode(WorkerNode):
     def _apply_reset(self, generation: int) -> None:
         self._applied_generation = generation
         if self._slam is not None:
+            self._save_ended_trajectory("reset")
             self._slam.reset()
         self._clear_outputs()
 
@@ -650,6 +657,7 @@ class TrackerNode(WorkerNode):
             if self._slam is not None:
                 self.counters["resets"] += 1
                 self._slam.finish()
+                self._save_ended_trajectory("new camera")
                 self._clear_outputs()
             self._slam = item.slam
         result = self._slam.process(item.prepared)
@@ -726,14 +734,27 @@ class TrackerNode(WorkerNode):
                 self._slam.finish()
             except Exception as exc:  # noqa: BLE001
                 self._shutdown_logger().error(f"finishing tracking failed: {exc}")
-        self.write_trajectory()
+        if self.params["trajectory_path"]:
+            self._write_trajectory(self.params["trajectory_path"], self._shutdown_logger())
 
-    def write_trajectory(self) -> None:
-        """The current trajectory (since the last reset), BA-corrected, to ``trajectory_path``."""
-        path = self.params["trajectory_path"]
-        if not path:
+    def _save_ended_trajectory(self, why: str) -> None:
+        """(track thread) A reset or a new camera ends the trajectory: keep it as the next numbered segment.
+
+        The segments go next to ``trajectory_path`` (``trajectory.segment1.txt``, ...), so a
+        restarted bag or a reset service call loses nothing; the trajectory still running at
+        shutdown goes to ``trajectory_path`` itself."""
+        if self._slam is None or not self._slam.frame_count:
             return
-        log = self._shutdown_logger()
+        self._segments += 1
+        if self.params["trajectory_path"]:
+            self.get_logger().info(f"the trajectory ends ({why}): keeping it as segment {self._segments}")
+            self._write_trajectory(str(segment_path(self.params["trajectory_path"], self._segments)),
+                                   self.get_logger())
+        if self._on_trajectory_end is not None:
+            self._on_trajectory_end(self._slam, why)
+
+    def _write_trajectory(self, path: str, log) -> None:
+        """The Slam's trajectory (since its last reset), BA-corrected, to ``path`` (TUM format)."""
         stamps, poses = self._slam.trajectory() if self._slam is not None else (np.zeros(0), np.zeros((0, 4, 4)))
         if not len(stamps):
             log.info(f"no tracked frames: {path} not written")

@@ -182,11 +182,23 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     assert response.success and str(save_dir / "cloud.ply") in response.message
     assert len(trimesh.load(save_dir / "cloud.ply").vertices) == len(points)
 
-    graph.close()  # shutdown: mesh and keyframe trajectory into save_dir
-    stamps, poses = read_tum_trajectory(save_dir / "keyframe_trajectory.txt")
+    # A reset ends the map: it is kept as segment 1 before it is discarded.
+    assert graph.call("reset").success
+    graph.spin_until(lambda: graph.mapper.builder.keyframe_poses() == {}, "the worker to reset the map")
+    stamps, poses = read_tum_trajectory(save_dir / "keyframe_trajectory.segment1.txt")
     assert len(stamps) == 3 and stamps[-1] == pytest.approx(last_ns / 1e9)
     np.testing.assert_allclose(poses[:, :3, 3], [room[i].gt_pose[:3, 3] for i in KEYFRAMES], atol=0.02)
+    assert len(read_mesh(save_dir / "mesh.segment1.ply").faces) > 100
+
+    # The next keyframe starts a new map, which shutdown saves under the plain names.
+    graph.publish(room[KEYFRAMES[-1]], last_ns + 166_666_667)
+    graph.spin_until(lambda: len(graph.mapper.builder.keyframe_poses()) == 1, "the new map's first keyframe")
+    graph.close()  # shutdown: mesh and keyframe trajectory into save_dir
+    stamps, poses = read_tum_trajectory(save_dir / "keyframe_trajectory.txt")
+    assert stamps.tolist() == pytest.approx([(last_ns + 166_666_667) / 1e9])
+    np.testing.assert_allclose(poses[0, :3, 3], room[KEYFRAMES[-1]].gt_pose[:3, 3], atol=0.02)
     assert len(read_mesh(save_dir / "mesh.ply").faces) > 100
+    assert not (save_dir / "mesh.segment2.ply").exists()
     assert set(graph.mapper.warnings) <= {"no_sync"}, graph.mapper.last_warnings
 
 

@@ -196,6 +196,12 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
     stamps, poses = read_tum_trajectory(save_dir / "keyframe_trajectory.txt")
     assert len(stamps) == 1 and stamps[0] == pytest.approx((t0 + 20 * PERIOD_NS) / 1e9)
     assert (save_dir / "mesh.ply").exists()
+    # What the reset ended was kept first: the tracker's trajectory and the map, as segment 1.
+    stamps, _ = read_tum_trajectory(tmp_path / "trajectory.segment1.txt")
+    np.testing.assert_allclose(stamps, (t0 + np.arange(N_FRAMES + 1) * PERIOD_NS) / 1e9, atol=1e-6)
+    stamps, _ = read_tum_trajectory(save_dir / "keyframe_trajectory.segment1.txt")
+    np.testing.assert_allclose(stamps, (t0 + np.array([0, 5, 10]) * PERIOD_NS) / 1e9, atol=1e-6)
+    assert len(read_mesh(save_dir / "mesh.segment1.ply").faces) > 100
     problems = {**tracker.last_warnings, **mapper.last_warnings}
     assert set(problems) <= {"no_sync"}, problems
 

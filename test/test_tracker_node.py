@@ -197,8 +197,9 @@ def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, 
     np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in got["pose"]], atol=1e-6)
 
 
-def test_services_reset_pause_resume(graphs, room):
-    graph = graphs()
+def test_services_reset_pause_resume(graphs, room, tmp_path):
+    trajectory = tmp_path / "trajectory.txt"
+    graph = graphs(trajectory_path=str(trajectory))
     graph.wait_matched()
     t = start_ns()
     for k in range(3):
@@ -214,6 +215,12 @@ def test_services_reset_pause_resume(graphs, room):
                      and graph.tracker.counters["processed"] == 4, "odometry and a 1-pose path after the reset")
     assert np.allclose(position(graph.received["odometry"][-1]), 0)  # a new trajectory at the identity
     assert graph.tracker.last_result.state == "init"
+    # The reset ended a trajectory: it is kept as the first segment, the one running at shutdown
+    # goes to trajectory_path.
+    times, poses = read_tum_trajectory(tmp_path / "trajectory.segment1.txt")
+    np.testing.assert_allclose(times, (t + np.arange(3) * PERIOD_NS) / 1e9, atol=1e-6)
+    np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in graph.received["pose"][:3]], atol=1e-6)
+    assert not trajectory.exists()
 
     assert graph.call("pause").success and graph.call("pause").message == "already paused"
     graph.publish(room[4], t + 4 * PERIOD_NS)
@@ -225,6 +232,10 @@ def test_services_reset_pause_resume(graphs, room):
     graph.publish(room[5], t + 5 * PERIOD_NS)
     graph.spin_until(lambda: len(graph.received["odometry"]) == 5, "odometry after resume")
     assert graph.tracker.counters["processed"] == 5
+    graph.close()
+    times, _ = read_tum_trajectory(trajectory)
+    np.testing.assert_allclose(times, (t + np.array([3, 5]) * PERIOD_NS) / 1e9, atol=1e-6)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trajectory.segment1.txt", "trajectory.txt"]
 
 
 class GatedSlam(Slam):
