@@ -272,6 +272,7 @@ class TrackerNode(WorkerNode):
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
         self._path = Path()
         self._latency_ms: deque[float] = deque(maxlen=128)  # the last few seconds
+        self._stamp_age_ms: deque[float] = deque(maxlen=128)  # image stamp to odometry publish, node clock
         self._track_ms: deque[float] = deque(maxlen=128)
 
         qos = qos_profile(p["qos"], p["queue_size"])
@@ -469,6 +470,14 @@ class TrackerNode(WorkerNode):
             text += f" (the synchroniser has dropped {dropped} unmatched messages so far)"
         self._warn("no_sync", text, period=max(limit, WARNING_PERIOD_S))
 
+    def latency_ms(self) -> dict[str, float]:
+        """Median latencies of the last 128 frames (NaN before the first): ``stamp_to_odometry``
+        (image stamp to odometry publish on the node clock: transport and queueing before
+        synchronisation included, so meaningful where the camera stamps with this host's clock,
+        or for a bag played with /clock) and ``sync_to_publish`` (synchronised to published)."""
+        return {"stamp_to_odometry": float(np.median(self._stamp_age_ms)) if self._stamp_age_ms else math.nan,
+                "sync_to_publish": float(np.median(self._latency_ms)) if self._latency_ms else math.nan}
+
     def _log_stats(self) -> None:
         now = time.monotonic()
         since, before = self._stats_last
@@ -481,7 +490,9 @@ class TrackerNode(WorkerNode):
         period = now - since
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
         dropped["invalid"] = delta["invalid"]
-        latency = f"{np.median(self._latency_ms):.0f}" if self._latency_ms else "-"
+        latency = self.latency_ms()
+        age = f"stamp-to-odometry {latency['stamp_to_odometry']:.0f} ms, " if self._stamp_age_ms else ""
+        sync = f"{latency['sync_to_publish']:.0f}" if self._latency_ms else "-"
         track = (f"{np.median(self._track_ms):.0f} (p90 {np.percentile(self._track_ms, 90):.0f})"
                  if self._track_ms else "-")
         states = ", ".join(f"{s} {delta[f'state_{s}']}" for s in ("ok", "weak", "lost") if delta[f"state_{s}"])
@@ -489,7 +500,7 @@ class TrackerNode(WorkerNode):
             f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received "
             f"({states or 'none tracked'}); dropped in the last {period:.0f} s: {sum(dropped.values())} "
             f"({', '.join(f'{k} {v}' for k, v in dropped.items())}); median track {track} ms, "
-            f"sync-to-publish {latency} ms"
+            f"{age}sync-to-publish {sync} ms"
         )
 
     # ------------------------------------------------------------------ worker threads
@@ -695,6 +706,7 @@ class TrackerNode(WorkerNode):
             except ValueError:  # no positive time step since the previous pose
                 msg = odometry(result.pose, stamp, odom, child, state, pose_msg=pose.pose)
             self._odometry_pub.publish(msg)
+            self._stamp_age_ms.append((self.get_clock().now().nanoseconds - stamp_to_ns(stamp)) / 1e6)
         if state in TRUSTED_STATES:
             self._previous = (result.pose, seconds)
             if self._pose_pub is not None:

@@ -8,6 +8,7 @@ executor is spun from the test thread; the node's worker thread tracks and publi
 from __future__ import annotations
 
 import itertools
+import math
 import subprocess
 import sys
 import threading
@@ -195,6 +196,17 @@ def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, 
     times, poses = read_tum_trajectory(trajectory)
     np.testing.assert_allclose(times, np.array(stamps) / 1e9, atol=1e-6)
     np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in got["pose"]], atol=1e-6)
+
+
+def test_latency_from_the_image_stamp_covers_the_whole_path(graphs, room):
+    graph = graphs()
+    graph.wait_matched()
+    assert all(math.isnan(v) for v in graph.tracker.latency_ms().values())  # nothing tracked yet
+    for k in range(4):  # stamped with the wall clock as they are sent, as a live camera driver does
+        graph.publish(room[k], time.time_ns())
+    graph.spin_until(lambda: graph.tracker.counters["processed"] == 4, "four frames tracked")
+    latency = graph.tracker.latency_ms()
+    assert 0 < latency["sync_to_publish"] < latency["stamp_to_odometry"] < 5_000, latency
 
 
 def test_services_reset_pause_resume(graphs, room, tmp_path):
