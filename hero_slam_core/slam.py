@@ -177,7 +177,7 @@ class Slam:
             self._poses = PoseLog()
             self._keyframe_stamps: dict[int, float] = {}
             self._keyframe_poses: dict[int, np.ndarray] = {}  # refined by bundle adjustment
-            self._tracked_keyframe_poses: dict[int, np.ndarray] = {}  # as tracked
+            self._newest_keyframe_as_tracked: np.ndarray | None = None  # before bundle adjustment
             self._last_pose: torch.Tensor | None = None
             self._before_last_pose: torch.Tensor | None = None
             self._last_stamps: tuple[float | None, float | None] = (None, None)  # of those two poses
@@ -504,7 +504,7 @@ class Slam:
         with self._poses_lock:
             if keyframe:
                 self._keyframe_poses[frame_id] = pose_np
-                self._tracked_keyframe_poses[frame_id] = pose_np
+                self._newest_keyframe_as_tracked = pose_np
                 self._keyframe_stamps[frame_id] = timestamp
                 reference = frame_id
             else:
@@ -579,7 +579,7 @@ class Slam:
             newest = self._last_keyframe_id
             if newest is None:
                 return np.eye(4)
-            return self._keyframe_poses[newest] @ np.linalg.inv(self._tracked_keyframe_poses[newest])
+            return self._keyframe_poses[newest] @ np.linalg.inv(self._newest_keyframe_as_tracked)
 
     def mesh(self, voxel: float | None = None):
         """Coloured triangle mesh of the current field (empty before initialisation or without a field)."""
