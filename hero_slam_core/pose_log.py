@@ -2,8 +2,8 @@
 
 A live tracker records 30 frames a second for hours. One Python object per frame (a pose array,
 its timestamp, a dict entry) cost about 500 bytes and, mixed with each frame's large transient
-buffers, kept the heap from giving freed memory back; rows in arrays that double when full cost
-120 bytes a frame and a few dozen allocations in a whole run.
+buffers, kept the heap from giving freed memory back; rows in arrays that double when full take
+120 bytes a frame (up to twice that reserved) and a few dozen allocations in a whole run.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ class PoseLog:
     """Every processed frame's timestamp and pose relative to the keyframe it was tracked against.
 
     Poses are stored relative so that bundle adjustment's later corrections of the keyframes
-    reach every frame when the trajectory is composed.
+    reach every frame when the trajectory is composed. Not thread-safe: :class:`~.slam.Slam`
+    appends and reads under its poses lock.
     """
 
     def __init__(self):
@@ -67,9 +68,9 @@ class PoseLog:
         count = len(self)
         if count == 0:
             return np.zeros(0), np.zeros((0, 4, 4))
-        ids, which = np.unique(self._references.values[:count], return_inverse=True)
+        ids, which = np.unique(self._references.values, return_inverse=True)
         relative = np.zeros((count, 4, 4))
-        relative[:, :3] = self._relative.values[:count]
+        relative[:, :3] = self._relative.values
         relative[:, 3, 3] = 1.0
         keyframes = np.stack([keyframe_poses[int(i)] for i in ids])
-        return self._stamps.values[:count].copy(), keyframes[which] @ relative
+        return self._stamps.values.copy(), keyframes[which] @ relative

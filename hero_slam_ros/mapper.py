@@ -544,28 +544,25 @@ class MapperNode(WorkerNode):
 
         Called in the thread that resets it: the worker here, the track thread in the slam
         executable (whose tracker owns the map)."""
-        if not self.params["save_dir"] or not len(view.keyframe_trajectory()[0]):
-            return
-        self._segments += 1
-        self.get_logger().info(f"the map ends ({why}): keeping it as segment {self._segments}")
-        self._save_map(view, self.get_logger(), self._segments)
+        if self._save_map(view, self.get_logger(), self._segments + 1, f"the map ends ({why}): "):
+            self._segments += 1
 
-    def _save_map(self, view: MapView | None, log, segment: int | None = None) -> None:
-        """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty;
-        ``segment`` numbers the files of an ended map."""
+    def _save_map(self, view: MapView | None, log, segment: int | None = None, context: str = "") -> bool:
+        """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty
+        (False when not); ``segment`` numbers the files of an ended map, ``context`` starts the log line."""
         folder = self.params["save_dir"]
         if not folder or view is None:
-            return
+            return False
         stamps, poses = view.keyframe_trajectory()
         if not len(stamps):
-            return
+            return False
         folder = Path(folder).expanduser()
         trajectory, mesh_path = folder / TRAJECTORY_FILE, folder / MESH_FILE
         if segment is not None:
             trajectory, mesh_path = segment_path(trajectory, segment), segment_path(mesh_path, segment)
         try:
             write_tum_trajectory(trajectory, stamps, poses)
-            log.info(f"wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")
+            log.info(f"{context}wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")
             mesh = view.mesh(self.params["voxel"] or None)
             if len(mesh.faces):
                 write_mesh_ply(mesh_path, mesh.vertices, mesh.faces, np.asarray(mesh.visual.vertex_colors)[:, :3])
@@ -573,7 +570,8 @@ class MapperNode(WorkerNode):
             else:
                 log.info(f"the mesh is empty: {mesh_path} not written")
         except (OSError, UserError) as exc:
-            log.error(f"cannot write the map into {folder}: {exc}")
+            log.error(f"{context}cannot write the map into {folder}: {exc}")
+        return True
 
 
 

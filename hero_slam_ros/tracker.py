@@ -490,9 +490,7 @@ class TrackerNode(WorkerNode):
         period = now - since
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
         dropped["invalid"] = delta["invalid"]
-        latency = self.latency_ms()
-        age = f"stamp-to-odometry {latency['stamp_to_odometry']:.0f} ms, " if self._stamp_age_ms else ""
-        sync = f"{latency['sync_to_publish']:.0f}" if self._latency_ms else "-"
+        latency = {k: "-" if math.isnan(v) else f"{v:.0f}" for k, v in self.latency_ms().items()}
         track = (f"{np.median(self._track_ms):.0f} (p90 {np.percentile(self._track_ms, 90):.0f})"
                  if self._track_ms else "-")
         states = ", ".join(f"{s} {delta[f'state_{s}']}" for s in ("ok", "weak", "lost") if delta[f"state_{s}"])
@@ -500,7 +498,7 @@ class TrackerNode(WorkerNode):
             f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received "
             f"({states or 'none tracked'}); dropped in the last {period:.0f} s: {sum(dropped.values())} "
             f"({', '.join(f'{k} {v}' for k, v in dropped.items())}); median track {track} ms, "
-            f"{age}sync-to-publish {sync} ms"
+            f"stamp-to-odometry {latency['stamp_to_odometry']} ms, sync-to-publish {latency['sync_to_publish']} ms"
         )
 
     # ------------------------------------------------------------------ worker threads
