@@ -62,7 +62,14 @@ from .conversions import (
     transform_stamped,
 )
 from .mesh_markers import delete_all_markers, serialized_mesh_markers
-from .parameters import NodeParameters, Spec, core_config, core_specs, qos_profile
+from .parameters import (
+    NodeParameters,
+    Spec,
+    check_output_folder,
+    core_config,
+    core_specs,
+    qos_profile,
+)
 from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes, segment_path
 
 NODE_NAME = "mapper"
@@ -106,7 +113,8 @@ MAP_OUTPUT_SPECS: list[Spec] = [
     Spec("odom_frame", "odom", "the tracker's frame: map_to_odom's child", check=_not_empty),
     Spec("save_dir", "", "folder for save_mesh / save_cloud and, on shutdown, mesh.ply and "
          "keyframe_trajectory.txt (TUM); a map a reset or a new camera ends is kept as mesh.segment1.ply "
-         "and keyframe_trajectory.segment1.txt, .segment2 ...; empty = no saving", read_only=False),
+         "and keyframe_trajectory.segment1.txt, .segment2 ...; empty = no saving", read_only=False,
+         check=check_output_folder),
 ]
 MAPPER_SPECS = MAP_BUILDING_SPECS + MAP_OUTPUT_SPECS
 

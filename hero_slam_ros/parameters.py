@@ -24,6 +24,7 @@ Facts of rclpy (Jazzy, 7.1) this relies on, checked by the node tests:
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -285,6 +286,35 @@ def _check_dataset_config(value: str) -> str | None:
 def _check_config_files(value: list[str]) -> str | None:
     missing = [f for f in value if not Path(f).expanduser().is_file()]
     return f"configuration file(s) not found: {', '.join(missing)}" if missing else None
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why outputs cannot go into ``folder`` (the writers create missing folders), or None."""
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
+
+
+def check_output_file(value: str) -> str | None:
+    """A file the node writes at shutdown: refused at startup, not when the user's data is lost."""
+    if not value:
+        return None
+    path = Path(value).expanduser()
+    if path.is_dir():
+        return f"{value} is a folder; name a file"
+    problem = _unwritable(path.parent)
+    return f"cannot write {value}: {problem}" if problem else None
+
+
+def check_output_folder(value: str) -> str | None:
+    """A folder the node saves into, on request and at shutdown (see :func:`check_output_file`)."""
+    problem = _unwritable(Path(value).expanduser()) if value else None
+    return f"cannot save into {value}: {problem}" if problem else None
 
 
 def _check_losses(value: list[str]) -> str | None:

@@ -72,6 +72,7 @@ from .parameters import (
     QOS_CHOICES,
     NodeParameters,
     Spec,
+    check_output_file,
     core_config,
     core_specs,
     qos_profile,
@@ -170,7 +171,7 @@ _TRACKER_SPECS: list[Spec] = [
          read_only=False, minimum=0.001),
     Spec("trajectory_path", "", "write the trajectory (TUM format) here on shutdown, and each one a reset or "
          "a new camera ends as <name>.segment1.txt, .segment2 ...; empty = do not",
-         read_only=False),
+         read_only=False, check=check_output_file),
 ]
 TRACKER_SPECS = tracker_specs("feature_metric")
 

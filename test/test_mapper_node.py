@@ -300,6 +300,10 @@ def test_parameters_file_remapping_and_unknown_parameters(context, tmp_path):
         MapperNode(context=context, parameter_overrides=[Parameter("profile", value="hybrid")])
     with pytest.raises(ParameterError, match="parameter 'voxel': must be a double"):
         MapperNode(context=context, parameter_overrides=[Parameter("voxel", value=1)])
+    # Outputs that could not be written are refused at startup, not lost at shutdown.
+    with pytest.raises(ParameterError, match=f"parameter 'save_dir': cannot save into {__file__}/map: "
+                       f"{__file__} is not a folder"):
+        MapperNode(context=context, parameter_overrides=[Parameter("save_dir", value=f"{__file__}/map")])
 
 
 def test_shipped_params_file_lists_every_parameter_with_a_comment():

@@ -523,6 +523,8 @@ def test_shipped_params_file_lists_every_parameter_with_a_comment():
     ("losses", ["rgb", "bogus"], "unknown warping losses ['bogus']"),
     ("device", "tpu", "unknown device 'tpu'"),
     ("slopp", 0.1, "unknown parameter slopp"),
+    ("trajectory_path", f"{__file__}/t.txt", f"cannot write {__file__}/t.txt: {__file__} is not a folder"),
+    ("trajectory_path", "/", "/ is a folder; name a file"),
 ])
 def test_invalid_parameters_fail_at_startup_naming_the_parameter(context, name, value, message):
     rclpy.init(context=context)
