@@ -19,7 +19,13 @@ from .config import SlamConfig, to_dict
 from .datasets.base import RGBDSequence
 from .errors import DatasetError, UserError
 from .evaluation import ate, plot_trajectories, rpe
-from .io import write_cloud_ply, write_json_atomic, write_mesh_ply, write_tum_trajectory
+from .io import (
+    make_folder,
+    write_cloud_ply,
+    write_json_atomic,
+    write_mesh_ply,
+    write_tum_trajectory,
+)
 from .slam import STATES, Slam
 
 log = logging.getLogger(__name__)
@@ -53,8 +59,7 @@ def run_sequence(
     sequence: RGBDSequence, cfg: SlamConfig, out_dir: Path, bounds: np.ndarray | None = None, progress: bool = True
 ) -> RunSummary:
     """Process every frame of ``sequence`` and write the outputs into ``out_dir``."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = make_folder(out_dir)  # before any frame: a bad --out fails at once
     slam = Slam(cfg, sequence.camera, bounds=bounds)
     states: Counter[str] = Counter()
     start = time.perf_counter()

@@ -73,6 +73,20 @@ def test_demo_reports_a_config_error_before_generating_anything(tmp_path):
     assert not (tmp_path / "demo").exists()
 
 
+def test_an_output_folder_that_cannot_be_made_is_named_before_any_work(tmp_path):
+    from hero_slam_core.datasets.synthetic import generate_sequence
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("in the way")
+    room = generate_sequence(tmp_path / "room", n_frames=3, width=80, height=60, seed=0)
+    for args in (["run", "--dataset", "synthetic", room, "--out", blocker / "out"],
+                 ["demo", "--frames", 3, "--out", blocker / "demo"]):
+        result = run_cli(*args)
+        assert result.returncode == 2, result.stderr
+        assert f"cannot create the output folder {blocker / args[-1].name}: Not a directory" in result.stderr
+        assert "Traceback" not in result.stderr
+
+
 def test_missing_image_is_named(tmp_path):
     root = tmp_path / "rgbd_dataset_freiburg3_test"
     root.mkdir()

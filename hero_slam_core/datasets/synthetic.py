@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import DatasetError, UserError
 from ..geometry import PinholeCamera
+from ..io import make_folder
 from .synthetic_scene import (
     Scene,
     View,
@@ -271,7 +272,7 @@ def generate_sequence(out_dir: Path, n_frames: int = 60, width: int = 320, heigh
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise DatasetError(f"synthetic sequence folder already exists and is not empty: {out_dir} "
                            "(pass overwrite=True to replace it)")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(out_dir.parent)
     began = time.perf_counter()
     temp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     old = None

@@ -17,6 +17,19 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from ..errors import UserError
+
+
+def make_folder(folder: str | os.PathLike) -> Path:
+    """``folder`` with its missing parents; a :class:`UserError` naming it when that is impossible
+    (a file in the way, no permission), so the user reads a sentence, not a traceback."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the output folder {folder}: {exc.strerror or exc}") from None
+    return folder
+
 
 @contextmanager
 def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
@@ -27,7 +40,7 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
     removed and ``path`` is left untouched.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(target.parent)
     tmp = target.with_name(f".{target.stem}.{secrets.token_hex(4)}.tmp{target.suffix}")
     # Create it ourselves (mode 0o666 minus umask), so the final file gets normal permissions.
     os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
