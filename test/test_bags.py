@@ -202,6 +202,9 @@ def test_start_end_seconds_interval_and_the_cli(room, tmp_path, capsys):
     assert cli.main(["convert", "synthetic", str(room.root), "--out", str(tmp_path / "x"), "--start", "5",
                      "--quiet"]) == 2
     assert "no frame between 5.0 s" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    for parent, why in ((tmp_path / "none", "does not exist"), (out / "metadata.yaml", "is not a folder")):
+        assert cli.main(["convert", "synthetic", str(room.root), "--out", str(parent / "bag"), "--quiet"]) == 2
+        assert f"the folder for {parent / 'bag'} {why}: {parent}" in capsys.readouterr().err
 
 
 class BrokenSequence(SyntheticSequence):

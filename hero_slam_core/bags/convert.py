@@ -124,7 +124,8 @@ def convert_sequence(
     if out.exists() and not overwrite:
         raise UserError(f"{out} exists: choose another --out or pass --overwrite")
     if not out.parent.is_dir():
-        raise UserError(f"the folder for {out} does not exist: {out.parent}")
+        why = "is not a folder" if out.parent.exists() else "does not exist"
+        raise UserError(f"the folder for {out} {why}: {out.parent}")
     picked = _selected(sequence, start_s, end_s)
     # Written as <out's folder>/.<name>.partial-<pid>/<name> (rosbag2 names its files after the
     # bag folder), then moved to ``out``.
