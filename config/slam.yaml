@@ -80,6 +80,9 @@ tracker:
     # Write the trajectory (TUM format, atomically) here on shutdown; "" = do not. A reset or a
     # new camera ends a trajectory: it is kept as <name>.segment1.txt, .segment2.txt, ...
     trajectory_path: ""
+    # While tracking, append the poses tracked since the last time to trajectory_path this often
+    # (s): a node that is killed (no shutdown) keeps all but its last seconds; 0 = only at shutdown.
+    trajectory_save_period_s: 10.0
 mapper:
   ros__parameters:
     # --- outputs -------------------------------------------------------------------------------

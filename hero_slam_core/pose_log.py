@@ -63,14 +63,15 @@ class PoseLog:
     def __len__(self) -> int:
         return len(self._stamps)
 
-    def trajectory(self, keyframe_poses: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Timestamps (N,) and camera-to-world poses (N, 4, 4): each keyframe's pose now @ relative."""
-        count = len(self)
-        if count == 0:
+    def trajectory(self, keyframe_poses: Mapping[int, np.ndarray], start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (N,) and camera-to-world poses (N, 4, 4) of the rows from ``start`` on: each
+        keyframe's pose now @ relative."""
+        count = len(self) - start
+        if count <= 0:
             return np.zeros(0), np.zeros((0, 4, 4))
-        ids, which = np.unique(self._references.values, return_inverse=True)
+        ids, which = np.unique(self._references.values[start:], return_inverse=True)
         relative = np.zeros((count, 4, 4))
-        relative[:, :3] = self._relative.values
+        relative[:, :3] = self._relative.values[start:]
         relative[:, 3, 3] = 1.0
         keyframes = np.stack([keyframe_poses[int(i)] for i in ids])
-        return self._stamps.values.copy(), keyframes[which] @ relative
+        return self._stamps.values[start:].copy(), keyframes[which] @ relative

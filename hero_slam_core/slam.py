@@ -547,10 +547,11 @@ class Slam:
             raise RuntimeError("the mapping thread failed") from error
 
     # -------------------------------------------------------------------- outputs
-    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Timestamps (N,) and camera-to-world poses (N, 4, 4) of every processed frame, BA-corrected."""
+    def trajectory(self, start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (N,) and camera-to-world poses (N, 4, 4) of every processed frame from the
+        ``start``-th on (a live node appends only the new ones to its file), BA-corrected."""
         with self._poses_lock:
-            return self._poses.trajectory(self._keyframe_poses)
+            return self._poses.trajectory(self._keyframe_poses, start)
 
     @property
     def frame_count(self) -> int:

@@ -28,6 +28,7 @@ node clock (``use_sim_time`` honoured) is only used to judge whether an input is
 from __future__ import annotations
 
 import math
+import pathlib
 import statistics
 import sys
 import time
@@ -47,7 +48,7 @@ from std_srvs.srv import Trigger
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
-from hero_slam_core.io import write_tum_trajectory
+from hero_slam_core.io import TumTrajectoryJournal, write_tum_trajectory
 from hero_slam_core.parallel import run_inline_on_this_thread
 from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam, warm_up_torch
 from hero_slam_core.sync import ApproximateTimeSynchronizer
@@ -172,6 +173,9 @@ _TRACKER_SPECS: list[Spec] = [
     Spec("trajectory_path", "", "write the trajectory (TUM format) here on shutdown, and each one a reset or "
          "a new camera ends as <name>.segment1.txt, .segment2 ...; empty = do not",
          read_only=False, check=check_output_file),
+    Spec("trajectory_save_period_s", 10.0, "append the poses tracked since the last time to trajectory_path this "
+         "often (s), so a node that is killed keeps all but its last seconds (rewritten whole, bundle-adjusted, at "
+         "shutdown); 0 = only at shutdown", read_only=False, minimum=0.0, maximum=3600.0),
 ]
 TRACKER_SPECS = tracker_specs("feature_metric")
 
@@ -270,6 +274,8 @@ class TrackerNode(WorkerNode):
         self._slam: Slam | None = None
         self._applied_generation = 0
         self._segments = 0  # trajectories ended by a reset or a new camera, written as segments
+        self._journal: TumTrajectoryJournal | None = None  # trajectory_path while tracking (_append_to_journal)
+        self._journal_due = 0.0  # monotonic s
         self._previous: tuple[np.ndarray, float] | None = None  # last trusted pose and its stamp (s)
         self._path = Path()
         self._latency_ms: deque[float] = deque(maxlen=128)  # the last few seconds
@@ -675,6 +681,28 @@ class TrackerNode(WorkerNode):
             self.counters["dropped_reset"] += 1  # reset while tracking: the result belongs to the old trajectory
             return
         self._publish(result, item.prepared.frame, item.input)
+        self._append_to_journal()
+
+    def _append_to_journal(self) -> None:
+        """(track thread) Every ``trajectory_save_period_s``, append the poses tracked since the last
+        time to ``trajectory_path``: a node that is killed (no shutdown) keeps its trajectory up to then."""
+        period, path = self.params["trajectory_save_period_s"], self.params["trajectory_path"]
+        now = time.monotonic()
+        if period <= 0 or not path or now < self._journal_due:
+            return
+        self._journal_due = now + period
+        if self._journal is not None and self._journal.path != pathlib.Path(path):  # the parameter was changed
+            self._journal.discard()
+            self._journal = None
+        if self._journal is None:
+            self._journal = TumTrajectoryJournal(path)
+        try:
+            self._journal.append(*self._slam.trajectory(start=self._journal.rows))
+        except (OSError, UserError) as exc:
+            self._journal.close()
+            self._journal = None  # the next time starts the file anew, from the first pose
+            self._warn("trajectory_save", f"cannot append the trajectory to {path}: {exc}; trying again in "
+                       f"{period:g} s and at shutdown")
 
     def _child_frame(self, image_frame: str) -> str:
         name = self.params["camera_frame"] or image_frame
@@ -745,6 +773,8 @@ class TrackerNode(WorkerNode):
                 self._slam.finish()
             except Exception as exc:  # noqa: BLE001
                 self._shutdown_logger().error(f"finishing tracking failed: {exc}")
+        if self._journal is not None:
+            self._journal.close()  # replaced by the whole trajectory (or kept, should that write fail)
         if self.params["trajectory_path"]:
             self._write_trajectory(self.params["trajectory_path"], self._shutdown_logger())
 
@@ -759,23 +789,29 @@ class TrackerNode(WorkerNode):
         self._segments += 1
         if self.params["trajectory_path"]:
             self.get_logger().info(f"the trajectory ends ({why}): keeping it as segment {self._segments}")
-            self._write_trajectory(str(segment_path(self.params["trajectory_path"], self._segments)),
-                                   self.get_logger())
+            written = self._write_trajectory(str(segment_path(self.params["trajectory_path"], self._segments)),
+                                             self.get_logger())
+            if written and self._journal is not None:  # trajectory_path belongs to the next trajectory
+                self._journal.discard()
+                self._journal = None
         if self._on_trajectory_end is not None:
             self._on_trajectory_end(self._slam, why)
 
-    def _write_trajectory(self, path: str, log) -> None:
-        """The Slam's trajectory (since its last reset), BA-corrected, to ``path`` (TUM format)."""
+    def _write_trajectory(self, path: str, log) -> bool:
+        """The Slam's trajectory (since its last reset), BA-corrected, to ``path`` (TUM format);
+        False when there was nothing to write or writing failed (logged)."""
         stamps, poses = self._slam.trajectory() if self._slam is not None else (np.zeros(0), np.zeros((0, 4, 4)))
         if not len(stamps):
             log.info(f"no tracked frames: {path} not written")
-            return
+            return False
         try:
             write_tum_trajectory(path, stamps, poses)
         except (OSError, UserError) as exc:
-            log.error(f"cannot write the trajectory to {path}: {exc}")
-            return
+            kept = f"; it holds the {self._journal.rows} poses appended while tracking" if self._journal else ""
+            log.error(f"cannot write the trajectory to {path}: {exc}{kept}")
+            return False
         log.info(f"wrote {len(stamps)} poses (TUM format) to {path}")
+        return True
 
 
 

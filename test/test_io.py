@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from hero_slam_core.errors import UserError
 from hero_slam_core.io import (
+    TumTrajectoryJournal,
     atomic_write,
     read_mesh,
     read_tum_trajectory,
@@ -142,6 +143,32 @@ def test_tum_writer_rejects_non_finite_poses(tmp_path):
     with pytest.raises(UserError, match="non-finite"):
         write_tum_trajectory(tmp_path / "t.txt", [0.0, 1.0], poses)
     assert not (tmp_path / "t.txt").exists()
+
+
+def test_journal_appends_the_same_text_the_atomic_writer_writes_whole(tmp_path):
+    poses, stamps = random_poses(30), 1305031102.175304 + np.arange(30) / 30.0
+    path = tmp_path / "traj.txt"
+    path.write_text("a previous run\n")
+    journal = TumTrajectoryJournal(path)
+    journal.append(np.zeros(0), np.zeros((0, 4, 4)))  # nothing yet: the old file stays
+    assert path.read_text() == "a previous run\n"
+    for part in (slice(0, 1), slice(1, 20), slice(20, 30)):
+        journal.append(stamps[part], poses[part])
+        assert journal.rows == part.stop
+        read_stamps, _ = read_tum_trajectory(path)  # readable after every append, not only at the end
+        assert len(read_stamps) == part.stop
+    write_tum_trajectory(tmp_path / "whole.txt", stamps, poses)
+    assert path.read_text() == (tmp_path / "whole.txt").read_text()
+    bad = random_poses(1)
+    bad[0, 1, 3] = np.nan
+    with pytest.raises(UserError, match="non-finite"):
+        journal.append([99.0], bad)
+    assert journal.rows == 30 and path.read_text() == (tmp_path / "whole.txt").read_text()
+    journal.discard()
+    assert not path.exists() and journal.rows == 0
+    journal.append(stamps[:2], poses[:2])  # starts anew
+    assert len(read_tum_trajectory(path)[0]) == 2
+    journal.close()
 
 
 def test_reads_real_tum_ground_truth():

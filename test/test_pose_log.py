@@ -44,6 +44,11 @@ def test_pose_log_composes_each_frame_with_its_keyframe_as_corrected_later():
     _, moved = log.trajectory({0: keyframes[0], 7: correction @ keyframes[7]})
     np.testing.assert_allclose(moved[:1200], poses[:1200], atol=1e-12)
     np.testing.assert_allclose(moved[1200:], correction @ poses[1200:], atol=1e-12)
+    # From a row on (what a live node appends to its file): the same rows, keyframe 0 not needed.
+    later_stamps, later = log.trajectory({7: keyframes[7]}, start=1500)
+    np.testing.assert_array_equal(later_stamps, stamps[1500:])
+    np.testing.assert_allclose(later, poses[1500:], atol=1e-12)
+    assert log.trajectory(keyframes, start=2500)[1].shape == (0, 4, 4)
 
 
 def test_pose_log_is_empty_before_the_first_frame_and_needs_each_keyframe():

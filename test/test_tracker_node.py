@@ -209,9 +209,49 @@ def test_latency_from_the_image_stamp_covers_the_whole_path(graphs, room):
     assert 0 < latency["sync_to_publish"] < latency["stamp_to_odometry"] < 5_000, latency
 
 
+def test_the_trajectory_file_grows_while_tracking_so_a_killed_node_keeps_it(graphs, room, tmp_path):
+    trajectory = tmp_path / "trajectory.txt"
+    graph = graphs(trajectory_path=str(trajectory), trajectory_save_period_s=0.001)  # after every frame
+    graph.wait_matched()
+    t = start_ns()
+
+    def track(k, path, rows):
+        """Frame k tracked; its pose published and appended to ``path`` (then ``rows`` long)."""
+        graph.publish(room[k], t + k * PERIOD_NS)
+        graph.spin_until(lambda: len(graph.received["pose"]) == k + 1 and path.exists()
+                         and path.read_text().count("\n") == rows + 1, f"frame {k} in {path.name}")
+
+    def assert_holds(path, frames, poses_published):
+        times, poses = read_tum_trajectory(path)
+        np.testing.assert_allclose(times, (t + np.array(frames) * PERIOD_NS) / 1e9, atol=1e-6)
+        np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in poses_published], atol=1e-6)
+        assert path.read_text().count("#") == 1  # one header, then only poses
+
+    for k in range(4):
+        track(k, trajectory, k + 1)
+    # No shutdown yet: the file already holds every pose, as published.
+    assert_holds(trajectory, range(4), graph.received["pose"])
+
+    # A reset: the ended trajectory is the first segment; the file starts again with the next one.
+    assert graph.call("reset").success
+    track(4, trajectory, 1)
+    assert_holds(tmp_path / "trajectory.segment1.txt", range(4), graph.received["pose"][:4])
+    assert_holds(trajectory, [4], graph.received["pose"][4:])
+
+    # trajectory_path changed while running: the new file gets the whole trajectory, the old one goes.
+    other = tmp_path / "elsewhere" / "trajectory.txt"
+    assert graph.tracker.set_parameters([Parameter("trajectory_path", value=str(other))])[0].successful
+    track(5, other, 2)
+    assert_holds(other, [4, 5], graph.received["pose"][4:])
+    assert not trajectory.exists()
+
+    graph.close()  # shutdown rewrites it whole (atomically): the same poses
+    assert_holds(other, [4, 5], graph.received["pose"][4:])
+
+
 def test_services_reset_pause_resume(graphs, room, tmp_path):
     trajectory = tmp_path / "trajectory.txt"
-    graph = graphs(trajectory_path=str(trajectory))
+    graph = graphs(trajectory_path=str(trajectory), trajectory_save_period_s=0.0)  # written at shutdown only
     graph.wait_matched()
     t = start_ns()
     for k in range(3):

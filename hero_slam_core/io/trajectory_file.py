@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..geometry import quaternion_to_rotation, rotation_to_quaternion
-from .atomic import write_text_atomic
+from .atomic import make_folder, write_text_atomic
 
 _COLUMNS = "timestamp tx ty tz qx qy qz qw"
 
@@ -60,12 +60,9 @@ def read_tum_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray
     return data[:, 0].copy(), poses
 
 
-def write_tum_trajectory(path: str | os.PathLike, timestamps: np.ndarray, poses: np.ndarray) -> None:
-    """Write camera-to-world ``poses`` (N, 4, 4) at ``timestamps`` (N,) as a TUM file, atomically.
-
-    Rotations are projected to the nearest rotation matrix, and quaternions are written
-    normalised with ``qw >= 0`` so that identical poses always produce identical text.
-    """
+def _tum_lines(path: str | os.PathLike, timestamps: np.ndarray, poses: np.ndarray) -> list[str]:
+    """One TUM line per pose; rotations projected to the nearest rotation matrix, quaternions
+    normalised with ``qw >= 0`` so that identical poses always produce identical text."""
     timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(timestamps):
@@ -73,10 +70,52 @@ def write_tum_trajectory(path: str | os.PathLike, timestamps: np.ndarray, poses:
     if not (np.isfinite(poses).all() and np.isfinite(timestamps).all()):
         raise UserError(f"refusing to write non-finite poses or timestamps to {path}")
     quats = rotation_to_quaternion(poses[:, :3, :3])
-    lines = [f"# {_COLUMNS}"]
-    for stamp, pose, q in zip(timestamps, poses, quats):
-        tx, ty, tz = pose[:3, 3]
-        lines.append(
-            f"{stamp:.6f} {tx:.9f} {ty:.9f} {tz:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
-        )
-    write_text_atomic(path, "\n".join(lines) + "\n")
+    return [f"{stamp:.6f} {pose[0, 3]:.9f} {pose[1, 3]:.9f} {pose[2, 3]:.9f} "
+            f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}" for stamp, pose, q in zip(timestamps, poses, quats)]
+
+
+def write_tum_trajectory(path: str | os.PathLike, timestamps: np.ndarray, poses: np.ndarray) -> None:
+    """Write camera-to-world ``poses`` (N, 4, 4) at ``timestamps`` (N,) as a TUM file, atomically."""
+    write_text_atomic(path, "\n".join([f"# {_COLUMNS}", *_tum_lines(path, timestamps, poses)]) + "\n")
+
+
+class TumTrajectoryJournal:
+    """A TUM trajectory file that grows by appending, for a process that can die without warning
+    (a killed node, a power cut) and must not take the whole trajectory with it.
+
+    Rewriting the whole file atomically costs 0.7 s an hour of 30 Hz poses, and growing; each
+    :meth:`append` writes only the new lines, flushed to disk (whole lines: a reader sees the
+    file up to the last append). The owner replaces the file atomically with the final
+    trajectory when it ends normally. Not thread-safe.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.rows = 0  # poses written
+        self._file = None
+
+    def append(self, timestamps: np.ndarray, poses: np.ndarray) -> None:
+        """Append these poses (the first call starts the file, replacing what was there)."""
+        lines = _tum_lines(self.path, timestamps, poses)
+        if not lines:
+            return
+        if self._file is None:
+            make_folder(self.path.parent)
+            self._file = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - kept open between appends
+            lines.insert(0, f"# {_COLUMNS}")
+        self._file.write("\n".join(lines) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.rows += len(timestamps)
+
+    def close(self) -> None:
+        """Stop appending (the file stays)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def discard(self) -> None:
+        """Close and delete the file: its trajectory was written elsewhere; the next append starts anew."""
+        self.close()
+        self.path.unlink(missing_ok=True)
+        self.rows = 0
