@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,13 @@ from scipy.spatial import cKDTree
 
 from hero_slam_core.config import config_path, load_config
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.evaluation.mesh_metrics import visible_mask
+from hero_slam_core.mapping.export import (
+    MeshSource,
+    extract_mesh,
+    observed_points,
+    surface_band,
+)
 from hero_slam_core.mapping.map_builder import MapBuilder
 
 KEYFRAMES = (0, 5, 10)
@@ -103,6 +111,30 @@ def test_mesh_and_cloud_lie_on_the_generators_surfaces(built, surface):
     assert len(points) > 1000 and colors.shape == points.shape
     distance, _ = surface.query(points)
     assert np.percentile(distance, 90) < 0.03  # measured depth at refined poses: sensor noise only
+
+
+def test_the_mesh_queries_the_field_near_measured_depth_only(built):
+    """Marching cubes in the band around the keyframes' depth points gives the faces the dense
+    grid gives after culling (every cube queried, then culled), except zero crossings farther
+    than the band from every depth point, and it queries part of the room only."""
+    builder, _ = built
+    with builder.lock:
+        source = MeshSource.capture(builder.field, builder.bounds, builder.keyframes)
+    voxel, tolerance = 0.03, 0.05
+    band = extract_mesh(source, voxel, builder.device, cull_tolerance=tolerance)
+    dense = extract_mesh(replace(source, cull_poses=None), voxel, builder.device)  # no band, no culling
+    seen = visible_mask(dense.vertices, source.cull_poses, source.cull_camera, source.cull_depths, tolerance)
+    kept = dense.vertices[np.unique(dense.faces[seen[dense.faces].all(axis=1)])]
+    assert len(band.faces) > 1000
+    assert cKDTree(kept).query(band.vertices)[0].max() < 1e-6  # nothing new, nothing moved
+    block = 4  # ceil(2 * tolerance / voxel) cubes
+    points = observed_points(source, block * voxel)
+    missing = kept[cKDTree(band.vertices).query(kept)[0] > 1e-6]
+    if len(missing):  # what the band leaves out lies beyond it
+        assert cKDTree(points).query(missing, p=np.inf)[0].min() > block * voxel - 1e-6
+    assert len(missing) < 0.05 * len(kept), (len(missing), len(kept))
+    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
+    assert surface_band(points, source.bounds[:, 0], shape, voxel, block).mean() < 0.9
 
 
 def test_correction_is_refined_times_inverse_received(built):

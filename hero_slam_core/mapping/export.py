@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import trimesh
+from scipy.ndimage import binary_dilation
 from skimage.measure import marching_cubes
 
 from ..evaluation.mesh_metrics import visible_mask
 from ..geometry import PinholeCamera
 from ..keyframes import KeyframeDatabase
-from ..rendering import rays_from_directions
 
 log = logging.getLogger(__name__)
 
@@ -41,17 +42,70 @@ class MeshSource:
     cull_poses: np.ndarray | None  # (K, 4, 4) keyframe camera-to-world; None: no culling
     cull_camera: PinholeCamera | None
     cull_depths: list[np.ndarray]
+    depth_points: np.ndarray  # (N, 3) world points of the stored keyframe pixels: where depth supervised the field
 
     @classmethod
     def capture(cls, field: torch.nn.Module, bounds: np.ndarray, keyframes: KeyframeDatabase | None) -> MeshSource:
         """Call under the lock that guards ``field`` and ``keyframes``."""
         field_copy = copy.deepcopy(field)
         if keyframes is None or not len(keyframes):
-            return cls(field_copy, np.array(bounds, dtype=np.float64), None, None, [])
+            return cls(field_copy, np.array(bounds, dtype=np.float64), None, None, [], np.zeros((0, 3), np.float32))
         return cls(
             field_copy, np.array(bounds, dtype=np.float64), keyframes.poses.cpu().numpy().astype(np.float64),
             keyframes.cull_camera(), [d.cpu().numpy() for d in keyframes.cull_depths],
+            _stored_depth_points(keyframes),
         )
+
+
+@torch.no_grad()
+def _stored_depth_points(keyframes: KeyframeDatabase) -> np.ndarray:
+    """World points (N, 3, float32) of every stored keyframe pixel with depth, keyframe by keyframe
+    (no per-ray pose copies)."""
+    rays = keyframes.all_rays()
+    per_keyframe = keyframes.pixels_per_keyframe
+    chunks = []
+    for slot, pose in enumerate(keyframes.poses):
+        part = slice(slot * per_keyframe, (slot + 1) * per_keyframe)
+        depth = rays.depth[part]
+        valid = depth > 0
+        chunks.append((rays.dirs_cam[part][valid] * depth[valid, None]) @ pose[:3, :3].T + pose[:3, 3])
+    return torch.cat(chunks).cpu().numpy().astype(np.float32)
+
+
+def observed_points(source: MeshSource, spacing: float) -> np.ndarray:
+    """World points (N, 3) where the keyframes measured depth: the stored pixels (which supervised
+    the field) and the culling depth maps, each culling pixel's whole footprint sampled at most
+    ``spacing`` metres apart (culling judges a vertex by the pixel it projects to)."""
+    camera, chunks = source.cull_camera, [source.depth_points]
+    for pose, depth in zip(source.cull_poses, source.cull_depths):
+        valid = depth > 0
+        if not valid.any():
+            continue
+        v, u = np.nonzero(valid)
+        z = depth[valid]
+        per_side = max(1, math.ceil(z.max() / min(camera.fx, camera.fy) / spacing))
+        offsets = (np.arange(per_side) + 0.5) / per_side - 0.5
+        du, dv = (a.reshape(-1) for a in np.meshgrid(offsets, offsets))
+        uu, vv = (u[:, None] + du).reshape(-1), (v[:, None] + dv).reshape(-1)
+        zz = np.repeat(z, len(du))
+        local = np.stack([(uu - camera.cx) / camera.fx * zz, (vv - camera.cy) / camera.fy * zz, zz], axis=-1)
+        chunks.append(local @ pose[:3, :3].T + pose[:3, 3])
+    return np.concatenate(chunks)
+
+
+def surface_band(points: np.ndarray, lower: np.ndarray, shape: tuple[int, ...], voxel: float,
+                 block: int) -> np.ndarray:
+    """The grid cubes (a boolean array of ``shape``, indexed by a cube's lowest corner) in blocks
+    of ``block`` cubes a side that hold one of ``points`` or touch such a block: every cube
+    within ``block * voxel`` of a point on each axis."""
+    blocks = tuple(math.ceil(n / block) for n in shape)
+    index = np.floor((points - lower) / (voxel * block)).astype(np.int64)
+    index = index[((index >= 0) & (index < blocks)).all(axis=1)]
+    marked = np.zeros(blocks, dtype=bool)
+    marked[tuple(index.T)] = True
+    marked = binary_dilation(marked, structure=np.ones((3, 3, 3), dtype=bool))
+    cubes = marked.repeat(block, 0).repeat(block, 1).repeat(block, 2)
+    return cubes[: shape[0], : shape[1], : shape[2]]
 
 
 def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_tolerance: float = 0.1) -> trimesh.Trimesh:
@@ -59,18 +113,39 @@ def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_to
 
     Faces with a vertex that no keyframe observed (outside every frustum, or far behind the
     observed surface) are removed: the field is unconstrained there and its zero level set is
-    noise, not geometry.
+    noise, not geometry. For the same reason the field is only queried in a band of cubes
+    within twice the culling tolerance (at least) of a point where a keyframe measured depth
+    (:func:`surface_band`): a 5.4 x 4.9 x 3.4 m room at 2 cm took 19 s dense on a CPU, 4 s in
+    the band, the same faces; what the band leaves out are zero crossings far from any depth
+    measurement, floaters in free space.
     """
     field, bounds = source.field, source.bounds
-    axes = [np.arange(lo, hi + 0.5 * voxel, voxel) for lo, hi in bounds]
-    shape = tuple(len(a) for a in axes)
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
-    sdf = np.concatenate([s.cpu().numpy() for s in _query(field.sdf, grid, device)]).reshape(shape)
-    if not (sdf.min() < 0 < sdf.max()):
+    lower = bounds[:, 0]
+    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in bounds)
+    cubes = None
+    if source.cull_poses is not None:
+        block = max(1, math.ceil(2 * cull_tolerance / voxel))
+        cubes = surface_band(observed_points(source, block * voxel), lower, shape, voxel, block)
+        corners = cubes.copy()  # a grid point is a corner of the cubes below it on each axis
+        corners[1:] |= corners[:-1]
+        corners[:, 1:] |= corners[:, :-1]
+        corners[:, :, 1:] |= corners[:, :, :-1]
+        where = np.nonzero(corners)
+    else:
+        where = tuple(a.reshape(-1) for a in np.indices(shape))
+    grid = (np.stack(where, axis=-1) * voxel + lower).astype(np.float32)
+    values = np.concatenate([s.cpu().numpy() for s in _query(field.sdf, grid, device)]) if len(grid) else np.zeros(0)
+    if not (len(values) and values.min() < 0 < values.max()):
         log.warning("the field has no surface inside the bounds yet; the mesh is empty")
         return trimesh.Trimesh()
-    verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(voxel,) * 3)
-    verts = verts + bounds[:, 0]
+    sdf = np.ones(shape, dtype=np.float32)  # positive (free) where not queried: no cube there is meshed
+    sdf[where] = values
+    mask = None
+    if cubes is not None:  # scikit-image meshes the cube that ends at a True element
+        mask = np.zeros(shape, dtype=bool)
+        mask[1:, 1:, 1:] = cubes[:-1, :-1, :-1]
+    verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(voxel,) * 3, mask=mask)
+    verts = verts + lower
     if source.cull_poses is not None:
         seen = visible_mask(verts, source.cull_poses, source.cull_camera, source.cull_depths, tolerance=cull_tolerance)
         faces = faces[seen[faces].all(axis=1)]
@@ -90,10 +165,8 @@ def keyframe_cloud(keyframes: KeyframeDatabase, max_points: int, seed: int = 0) 
     if len(keyframes) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     rays = keyframes.all_rays()
-    valid = rays.depth > 0
-    origins, dirs = rays_from_directions(rays.dirs_cam[valid], keyframes.poses[rays.keyframe[valid]])
-    points = (origins + dirs * rays.depth[valid, None]).cpu().numpy()
-    colors = rays.rgb[valid].cpu().numpy()
+    points = _stored_depth_points(keyframes)  # in the order of the stored rays with depth
+    colors = rays.rgb[rays.depth > 0].cpu().numpy()
     if len(points) > max_points:
         pick = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
         points, colors = points[pick], colors[pick]

@@ -1,0 +1,75 @@
+"""Mesh extraction benchmark: the band around measured depth against the dense grid, same map.
+
+    python bench/bench_mesh.py DATASET_KIND SEQUENCE_DIR [--keyframes 20] [--step 10] [--device cpu]
+
+Builds a map the way the mapper node does (``MapBuilder``, a keyframe every ``--step`` frames
+at its ground-truth pose, the dataset's configuration with the CPU profile), then extracts its
+mesh twice at ``output.mesh_voxel``: as the engine does (the field queried only in the band
+of cubes near the keyframes' depth points, then culled) and densely (every cube of the scene
+bounds queried, then culled by the same visibility test). Reports both times, the share of
+the grid the band queries, and how the two meshes differ (they should only differ by zero
+crossings far from every depth measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hero_slam_core.config import config_path, load_config
+from hero_slam_core.datasets import open_dataset
+from hero_slam_core.evaluation import visible_mask
+from hero_slam_core.mapping.export import MeshSource, extract_mesh, observed_points, surface_band
+from hero_slam_core.mapping.map_builder import MapBuilder
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("kind", choices=("tum", "replica", "scannet", "synthetic"))
+    parser.add_argument("sequence", type=Path)
+    parser.add_argument("--keyframes", type=int, default=20)
+    parser.add_argument("--step", type=int, default=10, help="frames between keyframes")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+
+    sequence = open_dataset(args.kind, args.sequence)
+    cfg = load_config([config_path(args.kind), config_path("cpu")], {"device": args.device})
+    builder = MapBuilder(cfg, sequence.camera)
+    for index in range(0, min(len(sequence), args.keyframes * args.step), args.step):
+        frame = sequence[index]
+        builder.add_keyframe(frame, frame.gt_pose)
+    with builder.lock:
+        source = MeshSource.capture(builder.field, builder.bounds, builder.keyframes)
+    voxel, tolerance = cfg.output.mesh_voxel, max(0.05, 2 * cfg.render.truncation)
+
+    start = time.perf_counter()
+    band = extract_mesh(source, voxel, builder.device, cull_tolerance=tolerance)
+    band_s = time.perf_counter() - start
+    start = time.perf_counter()
+    dense = extract_mesh(replace(source, cull_poses=None), voxel, builder.device)  # every cube, no culling
+    seen = visible_mask(dense.vertices, source.cull_poses, source.cull_camera, source.cull_depths, tolerance)
+    kept = dense.vertices[np.unique(dense.faces[seen[dense.faces].all(axis=1)])]
+    dense_s = time.perf_counter() - start
+
+    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
+    block = max(1, math.ceil(2 * tolerance / voxel))
+    share = surface_band(observed_points(source, block * voxel), source.bounds[:, 0], shape, voxel, block).mean()
+    missing = int((cKDTree(band.vertices).query(kept)[0] > 1e-6).sum())
+    extra = int((cKDTree(kept).query(band.vertices)[0] > 1e-6).sum())
+    extent = " x ".join(f"{hi - lo:.1f}" for lo, hi in source.bounds)
+    print(f"{args.sequence.name}: {len(builder)} keyframes of {sequence.camera.width}x{sequence.camera.height}, "
+          f"bounds {extent} m, voxel {voxel} m ({np.prod(shape) / 1e6:.1f} M grid points), {cfg.device}")
+    print(f"  band:  {band_s:6.1f} s  ({share:.1%} of the cubes queried), {len(band.vertices)} vertices")
+    print(f"  dense: {dense_s:6.1f} s  (every cube, then culled),   {len(kept)} vertices")
+    print(f"  speed-up {dense_s / band_s:.1f}x; dense vertices the band leaves out: {missing}; "
+          f"band vertices not in the dense mesh: {extra}")
+
+
+if __name__ == "__main__":
+    main()
