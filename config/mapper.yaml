@@ -51,3 +51,7 @@ mapper:
     # keyframe_trajectory.txt (TUM); a map that a reset or a new camera ends is kept as
     # mesh.segment1.ply and keyframe_trajectory.segment1.txt (then .segment2, ...); "" = no saving.
     save_dir: ""
+    # While the map changes, also write mesh.ply and keyframe_trajectory.txt into save_dir this
+    # often (s), atomically: a mapper that is killed (no shutdown) keeps its map up to then;
+    # 0.0 = only on shutdown.
+    save_period_s: 60.0

@@ -115,6 +115,9 @@ MAP_OUTPUT_SPECS: list[Spec] = [
          "keyframe_trajectory.txt (TUM); a map a reset or a new camera ends is kept as mesh.segment1.ply "
          "and keyframe_trajectory.segment1.txt, .segment2 ...; empty = no saving", read_only=False,
          check=check_output_folder),
+    Spec("save_period_s", 60.0, "while the map changes, also write mesh.ply and keyframe_trajectory.txt into "
+         "save_dir this often (s), atomically, so a mapper that is killed keeps its map up to then; 0.0 = only "
+         "on shutdown", read_only=False, minimum=0.0, maximum=86400.0),
 ]
 MAPPER_SPECS = MAP_BUILDING_SPECS + MAP_OUTPUT_SPECS
 
@@ -193,6 +196,10 @@ class MapperNode(WorkerNode):
         self.mesh_chunks = 0
         self._correction: np.ndarray | None = None
         self._segments = 0  # maps ended by a reset or a new camera, saved as segments
+        self._saved: tuple | None = None  # id, generation and version of the map last saved by _save_due
+        self._last_save = time.monotonic()
+        self._autosaved = False  # save_dir's plain-named files hold the current map (_save_due wrote them)
+        self._save_lock = threading.Lock()  # _save_due (worker) vs save_ended_map (the slam track thread)
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
 
         if not shared:
@@ -368,6 +375,7 @@ class MapperNode(WorkerNode):
                         self.counters["dropped_reset"] += 1
                 if self.builder is not None:
                     self._publish_due(self.builder)
+                    self._save_due(self.builder)
             except Exception as exc:  # noqa: BLE001 - the node keeps running on the next keyframe
                 if self._stop or not self.context.ok():
                     return
@@ -406,6 +414,7 @@ class MapperNode(WorkerNode):
                     self.counters["keyframes"] = len(view.keyframe_trajectory()[0])
                     self._publish_correction(view)
                 self._publish_due(view)
+                self._save_due(view)
             except Exception as exc:  # noqa: BLE001 - the node keeps publishing
                 if self._stop or not self.context.ok():
                     return
@@ -543,6 +552,22 @@ class MapperNode(WorkerNode):
                 self._published["cloud"] = version
                 self.counters["cloud_published"] += 1
 
+    def _save_due(self, view: MapView) -> None:
+        """(worker) Every ``save_period_s``, a changed map into ``save_dir``: a mapper that is killed
+        (no shutdown) keeps its map up to then. Logged the first time only."""
+        period = self.params["save_period_s"]
+        seen = (id(view), view.generation, view.version)
+        if (period <= 0 or not self.params["save_dir"] or not view.initialised or seen == self._saved
+                or time.monotonic() - self._last_save < period or self._applied_generation != self._generation):
+            return
+        with self._save_lock:
+            if not self._autosaved:
+                self.get_logger().info(f"saving the map into {self.params['save_dir']} every {period:g} s "
+                                       "while it changes")
+            if self._save_map(view, self.get_logger(), quiet=self._autosaved):
+                self._autosaved = True
+            self._saved, self._last_save = seen, time.monotonic()
+
     # ------------------------------------------------------------------ shutdown
     def _write_outputs(self) -> None:
         self._save_map(self._view(), self._shutdown_logger())
@@ -552,12 +577,22 @@ class MapperNode(WorkerNode):
 
         Called in the thread that resets it: the worker here, the track thread in the slam
         executable (whose tracker owns the map)."""
-        if self._save_map(view, self.get_logger(), self._segments + 1, f"the map ends ({why}): "):
+        with self._save_lock:
+            if not self._save_map(view, self.get_logger(), self._segments + 1, f"the map ends ({why}): "):
+                return
             self._segments += 1
+            if self._autosaved:  # the plain names belong to the next map: nothing of it is saved yet
+                folder = Path(self.params["save_dir"]).expanduser()
+                for name in (TRAJECTORY_FILE, MESH_FILE):
+                    (folder / name).unlink(missing_ok=True)
+                self._autosaved = False
 
-    def _save_map(self, view: MapView | None, log, segment: int | None = None, context: str = "") -> bool:
+    def _save_map(self, view: MapView | None, log, segment: int | None = None, context: str = "",
+                  quiet: bool = False) -> bool:
         """The mesh and the keyframe trajectory (TUM) into ``save_dir``, when set and non-empty
-        (False when not); ``segment`` numbers the files of an ended map, ``context`` starts the log line."""
+        (False when not); ``segment`` numbers the files of an ended map, ``context`` starts the log
+        line, ``quiet`` logs errors only."""
+        info = (lambda _: None) if quiet else log.info
         folder = self.params["save_dir"]
         if not folder or view is None:
             return False
@@ -570,13 +605,13 @@ class MapperNode(WorkerNode):
             trajectory, mesh_path = segment_path(trajectory, segment), segment_path(mesh_path, segment)
         try:
             write_tum_trajectory(trajectory, stamps, poses)
-            log.info(f"{context}wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")
+            info(f"{context}wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")
             mesh = view.mesh(self.params["voxel"] or None)
             if len(mesh.faces):
                 write_mesh_ply(mesh_path, mesh.vertices, mesh.faces, np.asarray(mesh.visual.vertex_colors)[:, :3])
-                log.info(f"wrote the mesh ({len(mesh.faces)} faces) to {mesh_path}")
+                info(f"wrote the mesh ({len(mesh.faces)} faces) to {mesh_path}")
             else:
-                log.info(f"the mesh is empty: {mesh_path} not written")
+                info(f"the mesh is empty: {mesh_path} not written")
         except (OSError, UserError) as exc:
             log.error(f"{context}cannot write the map into {folder}: {exc}")
         return True

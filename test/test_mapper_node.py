@@ -202,6 +202,36 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     assert set(graph.mapper.warnings) <= {"no_sync"}, graph.mapper.last_warnings
 
 
+def test_the_map_is_saved_while_it_changes_so_a_killed_mapper_keeps_it(graphs, room, tmp_path):
+    save_dir = tmp_path / "map"
+    graph = graphs(save_dir=str(save_dir), save_period_s=0.001)  # after every change
+    graph.wait_matched()
+    t0 = start_ns()
+    trajectory, mesh = save_dir / "keyframe_trajectory.txt", save_dir / "mesh.ply"
+
+    def saved_keyframes() -> int:
+        return len(read_tum_trajectory(trajectory)[0]) if trajectory.exists() else 0
+
+    for k, i in enumerate(KEYFRAMES[:2]):
+        graph.publish(room[i], t0 + k * 166_666_667)
+        graph.spin_until(lambda k=k: saved_keyframes() == k + 1 and mesh.exists(), f"keyframe {k} saved")
+    # No shutdown yet: both keyframes at their poses, and a mesh on the room's surfaces.
+    stamps, poses = read_tum_trajectory(trajectory)
+    np.testing.assert_allclose(stamps, (t0 + np.arange(2) * 166_666_667) / 1e9, atol=1e-6)
+    np.testing.assert_allclose(poses[:, :3, 3], [room[i].gt_pose[:3, 3] for i in KEYFRAMES[:2]], atol=0.02)
+    surface = cKDTree(trimesh.sample.sample_surface(trimesh.load(room.mesh_path, process=False), 100_000, seed=0)[0])
+    assert np.median(surface.query(read_mesh(mesh).vertices)[0]) < 0.05
+
+    # A reset: the map becomes segment 1, and the plain names wait for the next map.
+    assert graph.call("reset").success
+    graph.spin_until(lambda: (save_dir / "keyframe_trajectory.segment1.txt").exists() and not trajectory.exists()
+                     and not mesh.exists(), "the ended map kept as segment 1")
+    assert len(read_tum_trajectory(save_dir / "keyframe_trajectory.segment1.txt")[0]) == 2
+    graph.publish(room[KEYFRAMES[2]], t0 + 2 * 166_666_667)
+    graph.spin_until(lambda: saved_keyframes() == 1, "the next map saved")
+    assert read_tum_trajectory(trajectory)[0][0] == pytest.approx((t0 + 2 * 166_666_667) / 1e9)
+
+
 def test_bad_keyframes_warn_and_reset_publishes_deleteall(graphs, room):
     graph = graphs(sync_warning_s=0.2)
     graph.wait_matched()
