@@ -25,7 +25,12 @@ from scipy.spatial import cKDTree
 from hero_slam_core.config import config_path, load_config
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.evaluation import visible_mask
-from hero_slam_core.mapping.export import MeshSource, extract_mesh, observed_points, surface_band
+from hero_slam_core.mapping.export import (
+    MeshSource,
+    extract_mesh,
+    observed_points,
+    surface_band,
+)
 from hero_slam_core.mapping.map_builder import MapBuilder
 
 

@@ -128,13 +128,13 @@ def test_the_mesh_queries_the_field_near_measured_depth_only(built):
     assert len(band.faces) > 1000
     assert cKDTree(kept).query(band.vertices)[0].max() < 1e-6  # nothing new, nothing moved
     block = 4  # ceil(2 * tolerance / voxel) cubes
-    points = observed_points(source, block * voxel)
+    points = np.concatenate(observed_points(source, block * voxel))
     missing = kept[cKDTree(band.vertices).query(kept)[0] > 1e-6]
     if len(missing):  # what the band leaves out lies beyond it
         assert cKDTree(points).query(missing, p=np.inf)[0].min() > block * voxel - 1e-6
     assert len(missing) < 0.05 * len(kept), (len(missing), len(kept))
     shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
-    assert surface_band(points, source.bounds[:, 0], shape, voxel, block).mean() < 0.9
+    assert surface_band([points], source.bounds[:, 0], shape, voxel, block).mean() < 0.9
 
 
 def test_correction_is_refined_times_inverse_received(built):

@@ -6,6 +6,7 @@ import copy
 import logging
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -72,10 +73,10 @@ def _stored_depth_points(keyframes: KeyframeDatabase) -> np.ndarray:
     return torch.cat(chunks).cpu().numpy().astype(np.float32)
 
 
-def observed_points(source: MeshSource, spacing: float) -> np.ndarray:
-    """World points (N, 3) where the keyframes measured depth: the stored pixels (which supervised
-    the field) and the culling depth maps, each culling pixel's whole footprint sampled at most
-    ``spacing`` metres apart (culling judges a vertex by the pixel it projects to)."""
+def observed_points(source: MeshSource, spacing: float) -> list[np.ndarray]:
+    """World points (chunks of (N, 3)) where the keyframes measured depth: the stored pixels (which
+    supervised the field) and the culling depth maps, each culling pixel's whole footprint sampled
+    at most ``spacing`` metres apart (culling judges a vertex by the pixel it projects to)."""
     camera, chunks = source.cull_camera, [source.depth_points]
     for pose, depth in zip(source.cull_poses, source.cull_depths):
         valid = depth > 0
@@ -90,19 +91,21 @@ def observed_points(source: MeshSource, spacing: float) -> np.ndarray:
         zz = np.repeat(z, len(du))
         local = np.stack([(uu - camera.cx) / camera.fx * zz, (vv - camera.cy) / camera.fy * zz, zz], axis=-1)
         chunks.append(local @ pose[:3, :3].T + pose[:3, 3])
-    return np.concatenate(chunks)
+    return chunks
 
 
-def surface_band(points: np.ndarray, lower: np.ndarray, shape: tuple[int, ...], voxel: float,
+def surface_band(points: Sequence[np.ndarray], lower: np.ndarray, shape: tuple[int, ...], voxel: float,
                  block: int) -> np.ndarray:
     """The grid cubes (a boolean array of ``shape``, indexed by a cube's lowest corner) in blocks
-    of ``block`` cubes a side that hold one of ``points`` or touch such a block: every cube
-    within ``block * voxel`` of a point on each axis."""
+    of ``block`` cubes a side that hold one of the ``points`` (chunks of (N, 3)) or touch such a
+    block: every cube within ``block * voxel`` of a point on each axis."""
     blocks = tuple(math.ceil(n / block) for n in shape)
-    index = np.floor((points - lower) / (voxel * block)).astype(np.int64)
-    index = index[((index >= 0) & (index < blocks)).all(axis=1)]
     marked = np.zeros(blocks, dtype=bool)
-    marked[tuple(index.T)] = True
+    for chunk in points:
+        for start in range(0, len(chunk), _CHUNK):  # bounded temporaries: a long run stores millions
+            index = np.floor((chunk[start : start + _CHUNK] - lower) / (voxel * block)).astype(np.int64)
+            index = index[((index >= 0) & (index < blocks)).all(axis=1)]
+            marked[tuple(index.T)] = True
     marked = binary_dilation(marked, structure=np.ones((3, 3, 3), dtype=bool))
     cubes = marked.repeat(block, 0).repeat(block, 1).repeat(block, 2)
     return cubes[: shape[0], : shape[1], : shape[2]]
