@@ -1,12 +1,15 @@
 """Offline run of a dataset sequence through :class:`Slam`, and the files a run leaves behind.
 
 Outputs are written atomically at the end, and also when the run is interrupted (Ctrl-C),
-so a user never loses the trajectory computed so far.
+so a user never loses the trajectory computed so far; while it runs, the poses are appended to
+``trajectory.txt`` every few seconds, so even a killed run (the OOM killer, a lost SSH session
+without nohup) leaves its trajectory up to then.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -20,6 +23,7 @@ from .datasets.base import RGBDSequence
 from .errors import DatasetError, UserError
 from .evaluation import ate, plot_trajectories, rpe
 from .io import (
+    TumTrajectoryJournal,
     make_folder,
     write_cloud_ply,
     write_json_atomic,
@@ -31,6 +35,7 @@ from .slam import STATES, Slam
 log = logging.getLogger(__name__)
 
 _RUNNING_ATE_EVERY = 10  # frames between running-ATE updates in the progress bar
+_JOURNAL_PERIOD_S = 10.0  # seconds between appends of the new poses to trajectory.txt
 
 
 @dataclass
@@ -65,6 +70,7 @@ def run_sequence(
     start = time.perf_counter()
     interrupted = False
     running_ate = None
+    journal, journal_due = TumTrajectoryJournal(out_dir / "trajectory.txt"), time.monotonic() + _JOURNAL_PERIOD_S
     bar = tqdm(total=len(sequence), unit="frame", disable=not progress, dynamic_ncols=True)
     try:
         for i in range(len(sequence)):
@@ -87,12 +93,21 @@ def run_sequence(
                 postfix["ATE"] = f"{running_ate:.2f}cm"
             bar.set_postfix(postfix, refresh=False)
             bar.update(1)
+            if time.monotonic() >= journal_due:
+                journal_due = time.monotonic() + _JOURNAL_PERIOD_S
+                try:
+                    journal.append(*slam.trajectory(start=journal.rows))
+                except (OSError, UserError) as exc:
+                    log.warning("cannot append to %s (%s): the trajectory is written at the end only",
+                                journal.path, exc)
+                    journal_due = math.inf
         slam.finish()
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing the outputs computed so far to %s", out_dir)
     finally:
         bar.close()
+        journal.close()  # write_outputs replaces it with the whole, bundle-adjusted trajectory
     elapsed = time.perf_counter() - start
     return write_outputs(slam, sequence, cfg, out_dir, states, elapsed, interrupted)
 

@@ -7,10 +7,12 @@ import threading
 import numpy as np
 import pytest
 
+from hero_slam_core import runner
 from hero_slam_core.config import config_path, load_config
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.datasets.synthetic import generate_sequence
+from hero_slam_core.evaluation import ate
 from hero_slam_core.io import read_tum_trajectory
 from hero_slam_core.keyframes import KeyframeDatabase
 from hero_slam_core.runner import run_sequence
@@ -130,6 +132,36 @@ class InterruptingSequence:
         if i == 5:
             raise KeyboardInterrupt
         return self.seq[i]
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL: nothing after it runs (run_sequence catches only Ctrl-C)."""
+
+
+class KilledSequence(InterruptingSequence):
+    """A real sequence whose process dies at the 8th frame read; records trajectory.txt's rows at each read."""
+
+    def __init__(self, seq, trajectory):
+        super().__init__(seq)
+        self.trajectory, self.rows = trajectory, []
+
+    def __getitem__(self, i):
+        self.rows.append(self.trajectory.read_text().count("\n") - 1 if self.trajectory.exists() else 0)
+        if i == 8:
+            raise Killed
+        return self.seq[i]
+
+
+def test_a_killed_run_leaves_the_trajectory_up_to_then(tiny, tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "_JOURNAL_PERIOD_S", 0.0)  # append after every frame
+    sequence = KilledSequence(tiny, tmp_path / "trajectory.txt")
+    with pytest.raises(Killed):
+        run_sequence(sequence, quick_config(), tmp_path, bounds=tiny.scene_bounds, progress=False)
+    assert sequence.rows == list(range(9))  # it grew frame by frame
+    stamps, poses = read_tum_trajectory(tmp_path / "trajectory.txt")
+    np.testing.assert_allclose(stamps, tiny.timestamps[:8], atol=1e-6)
+    assert ate(*tiny.gt_trajectory, stamps, poses).rmse < 0.02
+    assert not (tmp_path / "metrics.json").exists()  # the run never ended
 
 
 def test_interrupted_run_still_writes_outputs(tiny, tmp_path):
