@@ -13,6 +13,8 @@ to odometry delivery, synchronisation and transport included), the achieved odom
 frames the tracker dropped (input frames without odometry), and the tracker process's resident
 memory every 5 s (flat = no unbounded queue). ``--jitter-ms`` offsets depth stamps from colour
 stamps (unsynchronised cameras; the synchroniser then waits for the next colour frame).
+``--watch-map`` subscribes the ``mesh`` and ``cloud`` topics as RViz does (the slam executable
+then extracts and publishes them, which costs it CPU) and reports how often each arrived.
 """
 
 from __future__ import annotations
@@ -30,8 +32,14 @@ import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image
+from rclpy.qos import (
+    DurabilityPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from visualization_msgs.msg import MarkerArray
 
 from hero_slam_core.datasets import open_dataset
 from hero_slam_ros.conversions import (
@@ -64,6 +72,7 @@ def main() -> None:
     parser.add_argument("--qos", choices=("reliable", "sensor_data"), default="sensor_data",
                         help="camera topics' QoS (sensor_data = best effort, as camera drivers publish)")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds streamed before measuring")
+    parser.add_argument("--watch-map", action="store_true", help="subscribe mesh and cloud (latched), as RViz does")
     parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="a node parameter (repeatable), e.g. --param 'config_files:=[threads1.yaml]'")
     args = parser.parse_args()
@@ -97,6 +106,11 @@ def main() -> None:
     received: list[float] = []
     node.create_subscription(Odometry, "odometry", lambda msg: (
         latencies.append(time.time_ns() - stamp_to_ns(msg.header.stamp)), received.append(time.monotonic())), 50)
+    arrivals: dict[str, list[float]] = {"mesh": [], "cloud": []}
+    if args.watch_map:
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        for name, kind in (("mesh", MarkerArray), ("cloud", PointCloud2)):
+            node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 60
@@ -142,6 +156,11 @@ def main() -> None:
     if len(lat):
         print(f"  latency stamp -> odometry: median {np.median(lat):.1f} ms, p90 {np.percentile(lat, 90):.1f} ms, "
               f"max {lat.max():.1f} ms")
+    if args.watch_map:
+        for name, times in arrivals.items():
+            times = [t for t in times if t >= warmup_end]
+            every = f", every {np.median(np.diff(times)):.1f} s (median)" if len(times) > 1 else ""
+            print(f"  {name}: {len(times)} received{every}")
     print(f"  tracker RSS every 5 s (MB): {' '.join(f'{m:.0f}' for m in memory)}")
     print(f"  RSS growth first -> last: {memory[-1] - memory[0]:+.0f} MB" if len(memory) > 1 else "")
     tracker.send_signal(2)
