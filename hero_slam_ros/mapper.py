@@ -198,7 +198,7 @@ class MapperNode(WorkerNode):
         self._segments = 0  # maps ended by a reset or a new camera, saved as segments
         self._saved: tuple | None = None  # id, generation and version of the map last saved by _save_due
         self._last_save = time.monotonic()
-        self._autosaved = False  # save_dir's plain-named files hold the current map (_save_due wrote them)
+        self._autosaved: Path | None = None  # the folder whose plain-named files _save_due wrote for this map
         self._save_lock = threading.Lock()  # _save_due (worker) vs save_ended_map (the slam track thread)
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
 
@@ -561,11 +561,11 @@ class MapperNode(WorkerNode):
                 or time.monotonic() - self._last_save < period or self._applied_generation != self._generation):
             return
         with self._save_lock:
-            if not self._autosaved:
-                self.get_logger().info(f"saving the map into {self.params['save_dir']} every {period:g} s "
-                                       "while it changes")
-            if self._save_map(view, self.get_logger(), quiet=self._autosaved):
-                self._autosaved = True
+            folder = Path(self.params["save_dir"]).expanduser()
+            if self._autosaved != folder:
+                self.get_logger().info(f"saving the map into {folder} every {period:g} s while it changes")
+            if self._save_map(view, self.get_logger(), quiet=self._autosaved == folder):
+                self._autosaved = folder
             self._saved, self._last_save = seen, time.monotonic()
 
     # ------------------------------------------------------------------ shutdown
@@ -581,11 +581,10 @@ class MapperNode(WorkerNode):
             if not self._save_map(view, self.get_logger(), self._segments + 1, f"the map ends ({why}): "):
                 return
             self._segments += 1
-            if self._autosaved:  # the plain names belong to the next map: nothing of it is saved yet
-                folder = Path(self.params["save_dir"]).expanduser()
+            if self._autosaved is not None:  # the plain names belong to the next map: none of it is saved yet
                 for name in (TRAJECTORY_FILE, MESH_FILE):
-                    (folder / name).unlink(missing_ok=True)
-                self._autosaved = False
+                    (self._autosaved / name).unlink(missing_ok=True)
+                self._autosaved = None
 
     def _save_map(self, view: MapView | None, log, segment: int | None = None, context: str = "",
                   quiet: bool = False) -> bool:

@@ -28,6 +28,7 @@ node clock (``use_sim_time`` honoured) is only used to judge whether an input is
 from __future__ import annotations
 
 import math
+import os
 import pathlib
 import statistics
 import sys
@@ -774,9 +775,10 @@ class TrackerNode(WorkerNode):
             except Exception as exc:  # noqa: BLE001
                 self._shutdown_logger().error(f"finishing tracking failed: {exc}")
         if self._journal is not None:
-            self._journal.close()  # replaced by the whole trajectory (or kept, should that write fail)
-        if self.params["trajectory_path"]:
-            self._write_trajectory(self.params["trajectory_path"], self._shutdown_logger())
+            self._journal.close()  # replaced by the whole trajectory, or kept should that write fail
+        path = self.params["trajectory_path"]
+        if path and not self._write_trajectory(path, self._shutdown_logger()) and self._journal is not None:
+            self._shutdown_logger().warning(f"{path} keeps the {self._journal.rows} poses appended while tracking")
 
     def _save_ended_trajectory(self, why: str) -> None:
         """(track thread) A reset or a new camera ends the trajectory: keep it as the next numbered segment.
@@ -789,13 +791,28 @@ class TrackerNode(WorkerNode):
         self._segments += 1
         if self.params["trajectory_path"]:
             self.get_logger().info(f"the trajectory ends ({why}): keeping it as segment {self._segments}")
-            written = self._write_trajectory(str(segment_path(self.params["trajectory_path"], self._segments)),
-                                             self.get_logger())
-            if written and self._journal is not None:  # trajectory_path belongs to the next trajectory
-                self._journal.discard()
-                self._journal = None
+            segment = segment_path(self.params["trajectory_path"], self._segments)
+            written = self._write_trajectory(str(segment), self.get_logger())
+            if self._journal is not None:  # trajectory_path belongs to the next trajectory
+                self._keep_journal_as(None if written else segment)
         if self._on_trajectory_end is not None:
             self._on_trajectory_end(self._slam, why)
+
+    def _keep_journal_as(self, segment: pathlib.Path | None) -> None:
+        """(track thread) Stop appending to trajectory_path: delete the file (``segment`` None: the
+        trajectory was written elsewhere) or, when writing the segment failed (a full disk), move the
+        poses appended so far there, which needs no space."""
+        journal, self._journal = self._journal, None
+        if segment is None:
+            journal.discard()
+            return
+        journal.close()
+        try:
+            os.replace(journal.path, segment)
+        except OSError as exc:
+            self.get_logger().error(f"cannot move {journal.path} to {segment}: {exc}")
+            return
+        self.get_logger().warning(f"kept the {journal.rows} poses appended while tracking as {segment}")
 
     def _write_trajectory(self, path: str, log) -> bool:
         """The Slam's trajectory (since its last reset), BA-corrected, to ``path`` (TUM format);
@@ -807,8 +824,7 @@ class TrackerNode(WorkerNode):
         try:
             write_tum_trajectory(path, stamps, poses)
         except (OSError, UserError) as exc:
-            kept = f"; it holds the {self._journal.rows} poses appended while tracking" if self._journal else ""
-            log.error(f"cannot write the trajectory to {path}: {exc}{kept}")
+            log.error(f"cannot write the trajectory to {path}: {exc}")
             return False
         log.info(f"wrote {len(stamps)} poses (TUM format) to {path}")
         return True

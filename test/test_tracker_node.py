@@ -249,6 +249,30 @@ def test_the_trajectory_file_grows_while_tracking_so_a_killed_node_keeps_it(grap
     assert_holds(other, [4, 5], graph.received["pose"][4:])
 
 
+def test_a_segment_that_cannot_be_written_keeps_the_appended_poses(graphs, room, tmp_path, monkeypatch):
+    """A full disk at a reset: the segment is the file appended while tracking, moved (no space needed)."""
+    trajectory = tmp_path / "trajectory.txt"
+    graph = graphs(trajectory_path=str(trajectory), trajectory_save_period_s=0.001)
+    graph.wait_matched()
+    t = start_ns()
+    for k in range(3):
+        graph.publish(room[k], t + k * PERIOD_NS)
+        graph.spin_until(lambda k=k: trajectory.exists() and trajectory.read_text().count("\n") == k + 2,
+                         f"frame {k} appended")
+
+    def full_disk(path, *args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tracker_module, "write_tum_trajectory", full_disk)
+    assert graph.call("reset").success
+    segment = tmp_path / "trajectory.segment1.txt"
+    graph.spin_until(segment.exists, "the appended poses kept as segment 1")
+    times, poses = read_tum_trajectory(segment)
+    np.testing.assert_allclose(times, (t + np.arange(3) * PERIOD_NS) / 1e9, atol=1e-6)
+    np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in graph.received["pose"][:3]], atol=1e-6)
+    assert not trajectory.exists()
+
+
 def test_services_reset_pause_resume(graphs, room, tmp_path):
     trajectory = tmp_path / "trajectory.txt"
     graph = graphs(trajectory_path=str(trajectory), trajectory_save_period_s=0.0)  # written at shutdown only
