@@ -14,7 +14,6 @@ crossings far from every depth measurement).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -27,6 +26,7 @@ from hero_slam_core.datasets import open_dataset
 from hero_slam_core.evaluation import visible_mask
 from hero_slam_core.mapping.export import (
     MeshSource,
+    band_block,
     extract_mesh,
     observed_points,
     surface_band,
@@ -63,7 +63,7 @@ def main() -> None:
     dense_s = time.perf_counter() - start
 
     shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
-    block = max(1, math.ceil(2 * tolerance / voxel))
+    block = band_block(voxel, tolerance)
     share = surface_band(observed_points(source, block * voxel), source.bounds[:, 0], shape, voxel, block).mean()
     missing = int((cKDTree(band.vertices).query(kept)[0] > 1e-6).sum())
     extra = int((cKDTree(kept).query(band.vertices)[0] > 1e-6).sum())

@@ -94,6 +94,12 @@ def observed_points(source: MeshSource, spacing: float) -> list[np.ndarray]:
     return chunks
 
 
+def band_block(voxel: float, cull_tolerance: float) -> int:
+    """Cubes per side of the surface band's blocks: at least the culling tolerance, so every
+    vertex that culling could keep behind a measured point lies in the band."""
+    return max(1, math.ceil(cull_tolerance / voxel - 1e-9))
+
+
 def surface_band(points: Sequence[np.ndarray], lower: np.ndarray, shape: tuple[int, ...], voxel: float,
                  block: int) -> np.ndarray:
     """The grid cubes (a boolean array of ``shape``, indexed by a cube's lowest corner) in blocks
@@ -117,17 +123,17 @@ def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_to
     Faces with a vertex that no keyframe observed (outside every frustum, or far behind the
     observed surface) are removed: the field is unconstrained there and its zero level set is
     noise, not geometry. For the same reason the field is only queried in a band of cubes
-    within twice the culling tolerance (at least) of a point where a keyframe measured depth
-    (:func:`surface_band`): a 5.4 x 4.9 x 3.4 m room at 2 cm took 19 s dense on a CPU, 4 s in
-    the band, the same faces; what the band leaves out are zero crossings far from any depth
-    measurement, floaters in free space.
+    within the culling tolerance (at least) of a point where a keyframe measured depth
+    (:func:`surface_band`): a 5.4 x 4.9 x 3.4 m room at 2 cm took 22 s dense on a CPU, 1.9 s
+    in the band, the same faces; what the band leaves out are zero crossings in free space
+    farther than that from any depth measurement (floaters).
     """
     field, bounds = source.field, source.bounds
     lower = bounds[:, 0]
     shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in bounds)
     cubes = None
     if source.cull_poses is not None:
-        block = max(1, math.ceil(2 * cull_tolerance / voxel))
+        block = band_block(voxel, cull_tolerance)
         cubes = surface_band(observed_points(source, block * voxel), lower, shape, voxel, block)
         corners = cubes.copy()  # a grid point is a corner of the cubes below it on each axis
         corners[1:] |= corners[:-1]
