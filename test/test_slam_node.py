@@ -135,7 +135,8 @@ def odometry_pose(msg: Odometry) -> np.ndarray:
 def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_path):
     save_dir = tmp_path / "map"
     trajectory = tmp_path / "trajectory.txt"
-    graph = graphs(tracker={"trajectory_path": str(trajectory)}, mapper={"save_dir": str(save_dir)})
+    graph = graphs(tracker={"trajectory_path": str(trajectory)},
+                   mapper={"save_dir": str(save_dir), "save_period_s": 0.001})  # saved after every change
     tracker, mapper = graph.slam.tracker, graph.slam.mapper
     assert tracker.cfg.tracking.profile == "hybrid" and tracker.cfg.mapping.background
     assert not any(topic.startswith("/keyframe") for topic, _ in tracker.get_publisher_names_and_types_by_node(
@@ -175,6 +176,10 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
     transform = got["map_to_odom"][-1]
     assert (transform.header.frame_id, transform.child_frame_id) == ("map", "odom")
 
+    # Saved while it changes (save_period_s), before any service call or shutdown.
+    saved = save_dir / "keyframe_trajectory.txt"
+    graph.spin_until(lambda: saved.exists() and len(read_tum_trajectory(saved)[0]) == 3
+                     and (save_dir / "mesh.ply").exists(), "the shared map saved while running")
     response = graph.call("save_mesh", "mapper")
     assert response.success and len(read_mesh(save_dir / "mesh.ply").faces) > 100, response.message
 
