@@ -142,6 +142,17 @@ def test_the_mesh_queries_the_field_near_measured_depth_only(built, surface):
     assert surface_band([points], source.bounds[:, 0], shape, voxel, block).mean() < 0.9
 
 
+def test_a_map_without_measured_depth_in_its_bounds_has_an_empty_mesh_and_says_why(built, caplog):
+    builder, _ = built
+    with builder.lock:
+        source = MeshSource.capture(builder.field, builder.bounds, builder.keyframes)
+    far = replace(source, depth_points=source.depth_points + 100.0,  # all outside the bounds
+                  cull_depths=[np.zeros_like(depth) for depth in source.cull_depths])
+    with caplog.at_level("WARNING"):
+        mesh = extract_mesh(far, 0.05, builder.device)
+    assert mesh.is_empty and "no keyframe measured depth inside the bounds" in caplog.text
+
+
 def test_correction_is_refined_times_inverse_received(built):
     builder, received = built
     refined = builder.keyframe_poses()[10]

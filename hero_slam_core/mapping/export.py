@@ -143,8 +143,11 @@ def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_to
     else:
         where = tuple(a.reshape(-1) for a in np.indices(shape))
     grid = (np.stack(where, axis=-1) * voxel + lower).astype(np.float32)
-    values = np.concatenate([s.cpu().numpy() for s in _query(field.sdf, grid, device)]) if len(grid) else np.zeros(0)
-    if not (len(values) and values.min() < 0 < values.max()):
+    if not len(grid):
+        log.warning("no keyframe measured depth inside the bounds yet; the mesh is empty")
+        return trimesh.Trimesh()
+    values = np.concatenate([s.cpu().numpy() for s in _query(field.sdf, grid, device)])
+    if not values.min() < 0 < values.max():
         log.warning("the field has no surface inside the bounds yet; the mesh is empty")
         return trimesh.Trimesh()
     sdf = np.ones(shape, dtype=np.float32)  # positive (free) where not queried: no cube there is meshed
