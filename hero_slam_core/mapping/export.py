@@ -34,9 +34,9 @@ def _query(fn, points: np.ndarray, device: torch.device) -> list[np.ndarray]:
 
 @dataclass
 class MeshSource:
-    """A copy of the field and of the keyframes' culling views, taken under the map's lock, so
-    that marching cubes (seconds on a CPU) runs without holding it: tracking and bundle
-    adjustment in other threads wait only for the copy."""
+    """A copy of the field, the keyframes' culling views and their depth points, taken under the
+    map's lock, so that marching cubes (seconds on a CPU) runs without holding it: tracking and
+    bundle adjustment in other threads wait only for the copy."""
 
     field: torch.nn.Module
     bounds: np.ndarray
