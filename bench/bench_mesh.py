@@ -28,6 +28,7 @@ from hero_slam_core.mapping.export import (
     MeshSource,
     band_block,
     extract_mesh,
+    grid_shape,
     observed_points,
     surface_band,
 )
@@ -62,7 +63,7 @@ def main() -> None:
     kept = dense.vertices[np.unique(dense.faces[seen[dense.faces].all(axis=1)])]
     dense_s = time.perf_counter() - start
 
-    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
+    shape = grid_shape(source.bounds, voxel)
     block = band_block(voxel, tolerance)
     share = surface_band(observed_points(source, block * voxel), source.bounds[:, 0], shape, voxel, block).mean()
     missing = int((cKDTree(band.vertices).query(kept)[0] > 1e-6).sum())

@@ -693,8 +693,7 @@ class TrackerNode(WorkerNode):
             return
         self._journal_due = now + period
         if self._journal is not None and self._journal.path != pathlib.Path(path):  # the parameter was changed
-            self._journal.discard()
-            self._journal = None
+            self._keep_journal_as(None)
         if self._journal is None:
             self._journal = TumTrajectoryJournal(path)
         try:

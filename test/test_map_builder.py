@@ -18,6 +18,7 @@ from hero_slam_core.mapping.export import (
     MeshSource,
     band_block,
     extract_mesh,
+    grid_shape,
     observed_points,
     surface_band,
 )
@@ -138,7 +139,7 @@ def test_the_mesh_queries_the_field_near_measured_depth_only(built, surface):
     # lies closer to the true surfaces than the dense one (at 320x240 and up nothing went).
     assert len(missing) < 0.15 * len(kept), (len(missing), len(kept))
     assert np.percentile(surface.query(band.vertices)[0], 90) < np.percentile(surface.query(kept)[0], 90)
-    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in source.bounds)
+    shape = grid_shape(source.bounds, voxel)
     assert surface_band([points], source.bounds[:, 0], shape, voxel, block).mean() < 0.9
 
 

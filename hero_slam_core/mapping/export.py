@@ -16,7 +16,7 @@ from skimage.measure import marching_cubes
 
 from ..evaluation.mesh_metrics import visible_mask
 from ..geometry import PinholeCamera
-from ..keyframes import KeyframeDatabase
+from ..keyframes import KeyframeDatabase, RaySample
 
 log = logging.getLogger(__name__)
 
@@ -54,15 +54,14 @@ class MeshSource:
         return cls(
             field_copy, np.array(bounds, dtype=np.float64), keyframes.poses.cpu().numpy().astype(np.float64),
             keyframes.cull_camera(), [d.cpu().numpy() for d in keyframes.cull_depths],
-            _stored_depth_points(keyframes),
+            _stored_depth_points(keyframes, keyframes.all_rays()),
         )
 
 
 @torch.no_grad()
-def _stored_depth_points(keyframes: KeyframeDatabase) -> np.ndarray:
-    """World points (N, 3, float32) of every stored keyframe pixel with depth, keyframe by keyframe
-    (no per-ray pose copies)."""
-    rays = keyframes.all_rays()
+def _stored_depth_points(keyframes: KeyframeDatabase, rays: RaySample) -> np.ndarray:
+    """World points (N, 3, float32) of every stored keyframe pixel with depth (``rays``: its
+    ``all_rays()``), keyframe by keyframe (no per-ray pose copies)."""
     per_keyframe = keyframes.pixels_per_keyframe
     chunks = []
     for slot, pose in enumerate(keyframes.poses):
@@ -92,6 +91,11 @@ def observed_points(source: MeshSource, spacing: float) -> list[np.ndarray]:
         local = np.stack([(uu - camera.cx) / camera.fx * zz, (vv - camera.cy) / camera.fy * zz, zz], axis=-1)
         chunks.append(local @ pose[:3, :3].T + pose[:3, 3])
     return chunks
+
+
+def grid_shape(bounds: np.ndarray, voxel: float) -> tuple[int, ...]:
+    """Grid points per axis of the marching-cubes grid over ``bounds`` (3, 2), both ends included."""
+    return tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in bounds)
 
 
 def band_block(voxel: float, cull_tolerance: float) -> int:
@@ -130,7 +134,7 @@ def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_to
     """
     field, bounds = source.field, source.bounds
     lower = bounds[:, 0]
-    shape = tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in bounds)
+    shape = grid_shape(bounds, voxel)
     cubes = None
     if source.cull_poses is not None:
         block = band_block(voxel, cull_tolerance)
@@ -177,7 +181,7 @@ def keyframe_cloud(keyframes: KeyframeDatabase, max_points: int, seed: int = 0) 
     if len(keyframes) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     rays = keyframes.all_rays()
-    points = _stored_depth_points(keyframes)  # in the order of the stored rays with depth
+    points = _stored_depth_points(keyframes, rays)  # in the order of the stored rays with depth
     colors = rays.rgb[rays.depth > 0].cpu().numpy()
     if len(points) > max_points:
         pick = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
