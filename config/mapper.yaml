@@ -32,13 +32,16 @@ mapper:
     ba_every: 1
     # Warn, naming the missing topics, when a keyframe stays incomplete this long (s).
     sync_warning_s: 5.0
+    # Log the keyframes mapped, their wait and mapping time and what was published this often
+    # (s); 0 = never. Read-only.
+    stats_period_s: 10.0
 
     # --- outputs -------------------------------------------------------------------------------
     # Marching-cubes voxel of the published and saved mesh (m); 0.0 = the configuration's
     # output.mesh_voxel.
     voxel: 0.0
     # Publish the mesh at most this often (s), only while subscribed and when the map changed;
-    # 0.0 = never (marching cubes costs time in the mapping thread).
+    # 0.0 = never (marching cubes runs in the publishing thread, beside mapping: it costs CPU).
     mesh_period_s: 5.0
     # Publish the cloud at most this often (s), only while subscribed and when the map changed;
     # 0.0 = never.

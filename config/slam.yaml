@@ -90,7 +90,7 @@ mapper:
     # output.mesh_voxel.
     voxel: 0.0
     # Publish the mesh at most this often (s), only while subscribed and when the map changed;
-    # 0.0 = never (marching cubes costs time in the mapping thread).
+    # 0.0 = never (marching cubes runs in the publishing thread, beside mapping: it costs CPU).
     mesh_period_s: 5.0
     # Publish the cloud at most this often (s), only while subscribed and when the map changed;
     # 0.0 = never.

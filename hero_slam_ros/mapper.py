@@ -8,10 +8,13 @@ Inputs: ``keyframe/color`` (any colour encoding the tracker accepts; it sends rg
 grouped by the core :class:`~hero_slam_core.sync.ApproximateTimeSynchronizer` with a slop of a
 microsecond, i.e. exact stamps (float seconds keep ~0.24 us at epoch times).
 
-Threads. The executor thread runs the callbacks (synchroniser, services); a worker thread owns
-the MapBuilder: it decodes and checks the queued keyframes, adds them (first-frame fit, bundle
-adjustment) and, between keyframes, publishes the outputs that are due. The queue between them
-is bounded (``max_backlog``): the oldest waiting keyframe is dropped, counted and warned about.
+Threads. The executor thread runs the callbacks (synchroniser, services); a mapping thread
+owns the MapBuilder: it decodes and checks the queued keyframes and adds them (first-frame fit,
+bundle adjustment). The queue between them is bounded (``max_backlog``): the oldest waiting
+keyframe is dropped, counted and warned about. A publishing thread extracts, publishes and saves
+the outputs that are due, so a keyframe never waits for marching cubes (the MapBuilder copies
+what a mesh needs under its lock and extracts it outside). Every ``stats_period_s`` the node
+logs how many keyframes it mapped, how long they waited and took, and what it published.
 
 Outputs, all in ``map_frame``: ``mesh`` (visualization_msgs/MarkerArray of TRIANGLE_LIST
 markers, built as CDR bytes; a DELETEALL goes first when the chunk count shrinks and on reset)
@@ -27,9 +30,8 @@ import math
 import sys
 import threading
 import time
-import traceback
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -77,6 +79,8 @@ MAX_MARKER_VERTICES = 60000  # RViz copes with TRIANGLE_LIST markers of this siz
 SYNC_SLOP_S = 1e-6  # "identical stamps", with room for float seconds' rounding
 CORRECTION_TOLERANCE = 1e-6  # change in map_to_odom (m, or rad-ish matrix entries) worth publishing
 _WATCHDOG_PERIOD_S = 0.25
+_PUBLISH_POLL_S = 0.05  # how often the publishing thread looks for a changed map
+_TIMING_SAMPLES = 512  # timings kept between two stats lines
 _NS = 1_000_000_000
 _MIN_VALID_DEPTH = 0.01
 MESH_FILE, CLOUD_FILE, TRAJECTORY_FILE = "mesh.ply", "cloud.ply", "keyframe_trajectory.txt"
@@ -100,6 +104,8 @@ MAP_BUILDING_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.n
     Spec("ba_every", 1, "keyframes per bundle adjustment (1 = after every keyframe)", minimum=1, maximum=1000),
     Spec("sync_warning_s", 5.0, "warn, naming the missing topics, when a keyframe stays incomplete this long (s)",
          read_only=False, minimum=0.01, maximum=3600.0),
+    Spec("stats_period_s", 10.0, "log the keyframes mapped, their wait and mapping time and what was published "
+         "this often (s); 0 = never", minimum=0.0, maximum=3600.0),
 ]
 # What and where it publishes and saves: the mapper of the slam node has only these.
 MAP_OUTPUT_SPECS: list[Spec] = [
@@ -130,6 +136,7 @@ class _Input:
     depth: Image
     camera_info: CameraInfo
     pose: PoseStamped
+    complete: float = field(default_factory=time.monotonic)  # when its four messages were together
 
 
 def marker_chunks(n_faces: int, max_vertices: int = MAX_MARKER_VERTICES) -> int:
@@ -183,13 +190,17 @@ class MapperNode(WorkerNode):
         self._pending: deque[_Input] = deque()
         self._generation = 0
 
-        # Worker thread (the map is also read by the save services, which is thread-safe).
+        # Mapping thread (the map is also read by the publishing thread and the save services,
+        # which is thread-safe).
         self.builder: MapBuilder | None = None
-        self._seen: tuple = (None, None, -1)  # shared: id, generation and version of the map last seen
         self._camera: PinholeCamera | None = None
         self._maps = None
         self._applied_generation = 0
         self._frame_index = 0
+        self._newest_input: tuple[float, Time] | None = None  # newest keyframe's seconds and message stamp
+
+        # Publishing thread.
+        self._seen: tuple = (None, None, -1)  # id, generation and version of the map last seen
         self._stamp = Time()  # newest keyframe's stamp (of the current map)
         self._published = {"mesh": -1, "cloud": -1}  # map version last published
         self._last_publish = {"mesh": -math.inf, "cloud": -math.inf}
@@ -199,8 +210,11 @@ class MapperNode(WorkerNode):
         self._saved: tuple | None = None  # id, generation and version of the map last saved by _save_due
         self._last_save = time.monotonic()
         self._autosaved: Path | None = None  # the folder whose plain-named files _save_due wrote for this map
-        self._save_lock = threading.Lock()  # _save_due (worker) vs save_ended_map (the slam track thread)
+        self._save_lock = threading.Lock()  # _save_due (publishing) vs save_ended_map (mapping / the slam track thread)
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
+        # Seconds per keyframe waited / mapped and per mesh extracted, since the last stats line.
+        self._timings = {kind: deque(maxlen=_TIMING_SAMPLES) for kind in ("wait", "map", "mesh")}
+        self._stats_last = (time.monotonic(), Counter(self.counters))
 
         if not shared:
             qos = qos_profile("reliable", p["queue_size"])
@@ -215,7 +229,10 @@ class MapperNode(WorkerNode):
                                                  lambda m: self._on_message("pose", m), qos),
             }
             self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
-            self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=steady)
+            if p["stats_period_s"] > 0:
+                self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
         self._mesh_pub = self.create_publisher(MarkerArray, "mesh", LATCHED_QOS)
         self._cloud_pub = self.create_publisher(PointCloud2, "cloud", LATCHED_QOS)
         self._map_to_odom_pub = self.create_publisher(TransformStamped, "map_to_odom", LATCHED_QOS)
@@ -224,7 +241,9 @@ class MapperNode(WorkerNode):
         self.create_service(Trigger, "~/save_cloud", self._on_save_cloud)
         self.create_service(Trigger, "~/reset", self._on_reset)
 
-        self._start_worker(self._work_shared if shared else self._work, "hero-slam-mapper-node")
+        if not shared:
+            self._start_worker(self._map_loop, "hero-slam-mapper-node")
+        self._start_worker(self._publish_loop, "hero-slam-map-publisher")
         source = ("the tracker's map (in-process)" if shared else
                   f"keyframes from {', '.join(self.topics.values())} mapped on {self.cfg.device}")
         self.get_logger().info(
@@ -259,7 +278,7 @@ class MapperNode(WorkerNode):
                 self._pending.popleft()
                 dropped = True
             self._pending.append(item)
-            self._cond.notify()
+            self._cond.notify_all()  # both threads wait on _cond: notify() might wake the publisher only
         if dropped:
             self.counters["dropped_backlog"] += 1
             self._warn("backlog", f"the mapper is behind by max_backlog = {self.params['max_backlog']} keyframes: "
@@ -284,7 +303,7 @@ class MapperNode(WorkerNode):
     def _on_reset(self, request, response):
         response.success = True
         if self._shared_map is not None:
-            self._on_shared_reset()  # the tracker resets the Slam; the worker then clears the outputs
+            self._on_shared_reset()  # the tracker resets the Slam; the publishing thread then clears the outputs
             response.message = "map and trajectory reset: the next frame starts a new map"
             self.get_logger().info(response.message)
             return response
@@ -294,7 +313,7 @@ class MapperNode(WorkerNode):
             self._generation += 1
             waiting = len(self._pending)
             self._pending.clear()
-            self._cond.notify()
+            self._cond.notify_all()
         self.counters["dropped_reset"] += waiting
         self.counters["resets"] += 1
         self._clear_outputs()
@@ -353,83 +372,65 @@ class MapperNode(WorkerNode):
     def _on_save_cloud(self, request, response):
         return self._save(response, "cloud")
 
-    # ------------------------------------------------------------------ worker thread
-    def _work(self) -> None:
+    # ------------------------------------------------------------------ stats (executor thread)
+    def _log_stats(self) -> None:
+        now = time.monotonic()
+        since, before = self._stats_last
+        counts = Counter(self.counters)
+        self._stats_last = (now, counts)
+        delta = counts - before
+        timings = {kind: list(samples) for kind, samples in self._timings.items()}
+        for samples in self._timings.values():
+            samples.clear()
+        if not delta["synced"] and not timings["map"] and not delta["mesh_published"] + delta["cloud_published"]:
+            return  # idle: the watchdog says what is missing
+        with self._cond:
+            backlog = len(self._pending)
+        period = now - since
+
+        def seconds(kind: str) -> str:
+            values = timings[kind]
+            return f"{np.median(values):.2f} s (max {max(values):.2f})" if values else "-"
+
+        self.get_logger().info(
+            f"{delta['keyframes']} keyframes mapped in the last {period:.0f} s of {delta['synced']} received; "
+            f"waited {seconds('wait')}, mapping {seconds('map')} each; backlog {backlog}, dropped "
+            f"{delta['dropped_backlog']}; published {delta['mesh_published']} meshes (extraction "
+            f"{seconds('mesh')}), {delta['cloud_published']} clouds"
+        )
+
+    # ------------------------------------------------------------------ mapping thread (standalone)
+    def _map_loop(self) -> None:
         while True:
             with self._cond:
-                if not self._stop and not self._pending and self._applied_generation == self._generation:
-                    self._cond.wait(0.05)
+                while not self._stop and not self._pending and self._applied_generation == self._generation:
+                    self._cond.wait()
                 if self._stop:
                     return
                 generation = self._generation
-                item = None
-                if self._applied_generation == generation and self._pending:
-                    item = self._pending.popleft()
-            try:
-                if self._applied_generation != generation:
-                    self._apply_reset(generation)
-                elif item is not None:
-                    if item.generation == generation:
-                        self._process(item)
-                    else:
-                        self.counters["dropped_reset"] += 1
-                if self.builder is not None:
-                    self._publish_due(self.builder)
-                    self._save_due(self.builder)
-            except Exception as exc:  # noqa: BLE001 - the node keeps running on the next keyframe
-                if self._stop or not self.context.ok():
-                    return
-                self.counters["errors"] += 1
-                try:
-                    self._warn("error", f"mapping failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}",
-                               error=True)
-                except Exception:  # noqa: BLE001
-                    traceback.print_exc()
+                item = self._pending.popleft() if self._applied_generation == generation else None
+            if not self._guarded("mapping", lambda: self._map_step(generation, item)):
+                return
 
-    def _work_shared(self) -> None:
-        """Publish the shared map as it changes; clear the outputs when it is reset or replaced."""
-        while True:
-            with self._cond:
-                if not self._stop:
-                    self._cond.wait(0.05)
-                if self._stop:
-                    return
-            try:
-                view = self._view()
-                if view is None:
-                    continue
-                seen = (id(view), view.generation)
-                if seen[:2] != self._seen[:2]:
-                    if self._seen[0] is not None:
-                        self.counters["resets"] += 1
-                        self._correction = None
-                        self._clear_outputs()
-                    self._seen = (*seen, -1)
-                if view.version != self._seen[2]:  # new keyframes or bundle adjustment
-                    self._seen = (*seen, view.version)
-                    stamp = view.newest_stamp()
-                    if stamp is None:
-                        continue
-                    self._stamp = seconds_to_stamp(stamp)
-                    self.counters["keyframes"] = len(view.keyframe_trajectory()[0])
-                    self._publish_correction(view)
-                self._publish_due(view)
-                self._save_due(view)
-            except Exception as exc:  # noqa: BLE001 - the node keeps publishing
-                if self._stop or not self.context.ok():
-                    return
-                self.counters["errors"] += 1
-                self._warn("error", f"publishing the map failed: {type(exc).__name__}: {exc}\n"
-                           f"{traceback.format_exc()}", error=True)
+    def _map_step(self, generation: int, item: _Input | None) -> None:
+        if item is None:
+            self._apply_reset(generation)
+        elif item.generation == generation:
+            self._timings["wait"].append(time.monotonic() - item.complete)
+            started = time.monotonic()
+            if self._process(item):
+                self._timings["map"].append(time.monotonic() - started)
+        else:
+            self.counters["dropped_reset"] += 1
 
     def _apply_reset(self, generation: int) -> None:
+        """The reset service's request, in the thread that owns the map (the publishing thread
+        clears the outputs when it sees the map's new generation)."""
         self._applied_generation = generation
         if self.builder is not None:
             self.save_ended_map(self.builder, "reset")
             self.builder.reset()
         self._frame_index = 0
-        self._correction = None
-        self._clear_outputs()  # again: a publish may have raced the service's
 
     def _decode(self, item: _Input) -> tuple[Frame, np.ndarray] | None:
         where = f"keyframe at t={stamp_to_ns(item.stamp) / _NS:.6f}"
@@ -476,8 +477,6 @@ class MapperNode(WorkerNode):
             self.counters["resets"] += 1
             self.save_ended_map(self.builder, "new camera")
             self.builder.reset()
-            self._correction = None
-            self._clear_outputs()
         try:
             self.builder = MapBuilder(self.cfg, camera.without_distortion(), ba_every=self.params["ba_every"])
         except UserError as exc:
@@ -487,21 +486,63 @@ class MapperNode(WorkerNode):
         self._maps = camera.undistort_maps() if camera.has_distortion else None
         return True
 
-    def _process(self, item: _Input) -> None:
+    def _process(self, item: _Input) -> bool:
+        """Decode, check and map one keyframe; False when it was refused (warned about)."""
         decoded = self._decode(item)
         if decoded is None:
-            return
+            return False
         frame, pose = decoded
+        self._newest_input = (frame.timestamp, item.stamp)
         try:
             self.builder.add_keyframe(frame, pose)
         except ValueError as exc:
-            return self._reject("keyframe", str(exc))
-        if item.generation != self._generation:
-            return  # reset while mapping: the worker resets before anything is published
+            self._reject("keyframe", str(exc))
+            return False
         self.counters["keyframes"] += 1
-        self._stamp = item.stamp
-        self._publish_correction(self.builder)
-        return None
+        return True
+
+    # ------------------------------------------------------------------ publishing thread
+    def _publish_loop(self) -> None:
+        """Publish and save the map as it changes; clear the outputs when it is reset or replaced."""
+        while True:
+            with self._cond:
+                if not self._stop:
+                    self._cond.wait(_PUBLISH_POLL_S)
+                if self._stop:
+                    return
+            if not self._guarded("publishing the map", self._publish_step):
+                return
+
+    def _publish_step(self) -> None:
+        view = self._view()
+        if view is None:
+            return
+        shared = self._shared_map is not None
+        seen = (id(view), view.generation)
+        if seen != self._seen[:2]:  # reset, or a new map (a new camera)
+            if self._seen[0] is not None:
+                if shared:  # the standalone node counts the resets it makes
+                    self.counters["resets"] += 1
+                self._correction = None
+                self._clear_outputs()
+            self._seen = (*seen, -1)
+        if view.version != self._seen[2]:  # new keyframes or bundle adjustment
+            self._seen = (*seen, view.version)
+            stamp = view.newest_stamp()
+            if stamp is None:
+                return
+            self._stamp = self._message_stamp(stamp)
+            if shared:
+                self.counters["keyframes"] = len(view.keyframe_trajectory()[0])
+            self._publish_correction(view)
+        self._publish_due(view)
+        self._save_due(view)
+
+    def _message_stamp(self, seconds: float) -> Time:
+        """The stamp of the keyframe at ``seconds``: its message's own when this node received it
+        (float seconds would round it by up to a fraction of a microsecond)."""
+        newest = self._newest_input
+        return newest[1] if newest is not None and newest[0] == seconds else seconds_to_stamp(seconds)
 
     def _publish_correction(self, view: MapView) -> None:
         correction = view.correction()
@@ -524,12 +565,15 @@ class MapperNode(WorkerNode):
         if self._applied_generation != self._generation:
             return  # a reset is pending: do not republish the old map
         frame = self.params["map_frame"]
+        generation = view.generation
         if self._due("mesh", self._mesh_pub, view):
             version = view.version
+            started = time.monotonic()
             mesh = view.mesh(self.params["voxel"] or None)
             self._last_publish["mesh"] = time.monotonic()
+            self._timings["mesh"].append(self._last_publish["mesh"] - started)
             with self._publish_lock:
-                if self._applied_generation != self._generation:
+                if not self._current(view, generation):
                     return
                 chunks = marker_chunks(len(mesh.faces))
                 if chunks < self.mesh_chunks or chunks == 0:
@@ -546,14 +590,19 @@ class MapperNode(WorkerNode):
             points, colors = view.cloud()
             self._last_publish["cloud"] = time.monotonic()
             with self._publish_lock:
-                if self._applied_generation != self._generation:
+                if not self._current(view, generation):
                     return
                 self._cloud_pub.publish(point_cloud2(points, colors, self._stamp, frame))
                 self._published["cloud"] = version
                 self.counters["cloud_published"] += 1
 
+    def _current(self, view: MapView, generation: int) -> bool:
+        """(under _publish_lock) False when a reset came after ``view`` was read at ``generation``:
+        what was read from it is stale and must not follow the reset's DELETEALL."""
+        return self._applied_generation == self._generation and view.generation == generation
+
     def _save_due(self, view: MapView) -> None:
-        """(worker) Every ``save_period_s``, a changed map into ``save_dir``: a mapper that is killed
+        """(publishing thread) Every ``save_period_s``, a changed map into ``save_dir``: a mapper that is killed
         (no shutdown) keeps its map up to then. Logged the first time only."""
         period = self.params["save_period_s"]
         seen = (id(view), view.generation, view.version)
@@ -575,7 +624,7 @@ class MapperNode(WorkerNode):
     def save_ended_map(self, view: MapView, why: str) -> None:
         """Keep a map that a reset or a new camera is about to discard as the next numbered segment.
 
-        Called in the thread that resets it: the worker here, the track thread in the slam
+        Called in the thread that resets it: the mapping thread here, the track thread in the slam
         executable (whose tracker owns the map)."""
         with self._save_lock:
             if not self._save_map(view, self.get_logger(), self._segments + 1, f"the map ends ({why}): "):

@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections import Counter
 from pathlib import Path
 from typing import Callable, Sequence
@@ -127,6 +128,22 @@ class WorkerNode(WarningsMixin, Node):
         worker = threading.Thread(target=target, name=name, daemon=True)
         self._workers.append(worker)
         worker.start()
+
+    def _guarded(self, stage: str, step) -> bool:
+        """Run one step of a worker loop; False when the worker should end. An exception is a bug,
+        not bad input: counted in the subclass's ``counters["errors"]`` and logged with its traceback."""
+        try:
+            step()
+        except Exception as exc:  # noqa: BLE001 - the node keeps running on the next frame
+            if self._stop or not self.context.ok():
+                return False
+            self.counters["errors"] += 1
+            try:
+                self._warn("error", f"{stage} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}",
+                           error=True)
+            except Exception:  # noqa: BLE001 - reporting must not end the worker
+                traceback.print_exc()
+        return True
 
     def close(self) -> None:
         """Stop the worker, then write the outputs; idempotent."""

@@ -33,7 +33,6 @@ import pathlib
 import statistics
 import sys
 import time
-import traceback
 from collections import Counter, deque
 from dataclasses import dataclass, replace
 from typing import Callable, Sequence
@@ -515,21 +514,6 @@ class TrackerNode(WorkerNode):
     # the track thread takes _prepared (Slam.process, publishing). Only the track thread calls
     # process / reset / finish on a Slam; the prepare thread creates one per camera, and the
     # track thread switches to it (finishing the old one) with the first frame prepared for it.
-
-    def _guarded(self, stage: str, step) -> bool:
-        """Run one step of a worker loop; False when the worker should end."""
-        try:
-            step()
-        except Exception as exc:  # noqa: BLE001 - the node keeps running on the next frame
-            if self._stop or not self.context.ok():
-                return False
-            self.counters["errors"] += 1  # a bug, not bad input: keep the traceback
-            try:
-                self._warn("error", f"{stage} failed: {type(exc).__name__}: {exc}\n{traceback.format_exc()}",
-                           error=True)
-            except Exception:  # noqa: BLE001 - reporting must not end the worker
-                traceback.print_exc()
-        return True
 
     def _prepare_delay(self) -> float | None:
         """(under _cond) Seconds until the next pending frame is prepared (None: wait to be notified)."""

@@ -165,6 +165,19 @@ def test_correction_is_refined_times_inverse_received(built):
     assert np.abs(correction - np.eye(4)).max() > 1e-5  # bundle adjustment moved the newest keyframe
 
 
+def test_correction_waits_for_a_keyframes_bundle_adjustment(room):
+    """A keyframe not yet bundle-adjusted keeps the last adjusted one's correction, not the identity."""
+    builder = MapBuilder(quick_config(optimise_poses=True), room.camera, bounds=room.scene_bounds, ba_every=2)
+    for i in (0, 5, 10):  # bundle adjustment after 10 (the second since the first keyframe)
+        builder.add_keyframe(room[i], room[i].gt_pose)
+    correction = builder.correction()
+    stored = room[10].gt_pose.astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(correction, builder.keyframe_poses()[10] @ np.linalg.inv(stored), atol=1e-12)
+    assert np.abs(correction - np.eye(4)).max() > 1e-5
+    builder.add_keyframe(room[3], room[3].gt_pose)  # waits for the next bundle adjustment
+    np.testing.assert_array_equal(builder.correction(), correction)
+
+
 def test_correction_is_identity_without_pose_optimisation(room):
     builder = MapBuilder(quick_config(optimise_poses=False, first_frame_iterations=2, iterations=1), room.camera,
                          bounds=room.scene_bounds)

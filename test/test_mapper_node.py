@@ -2,13 +2,16 @@
 
 One rclpy Context per test, on a random domain limited to this host; a feeder node publishes
 keyframes as the tracker does (four topics, one stamp) and records the outputs. The executor
-is spun from the test thread; the node's worker thread maps and publishes.
+is spun from the test thread; the node's mapping thread maps, its publishing thread publishes.
 """
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+import threading
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -142,7 +145,8 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     got = graph.received
     graph.spin_until(lambda: graph.mapper.counters["keyframes"] == 3 and got["mesh"] and got["cloud"]
                      and conv.stamp_to_ns(got["cloud"][-1].header.stamp) == last_ns
-                     and conv.stamp_to_ns(got["mesh"][-1].markers[0].header.stamp) == last_ns, "the map of three keyframes")
+                     and conv.stamp_to_ns(got["mesh"][-1].markers[0].header.stamp) == last_ns
+                     and conv.stamp_to_ns(got["map_to_odom"][-1].header.stamp) == last_ns, "the map of three keyframes")
 
     markers = got["mesh"][-1].markers
     assert markers and all(m.type == Marker.TRIANGLE_LIST and m.header.frame_id == "map" for m in markers)
@@ -290,6 +294,49 @@ def test_bad_keyframes_warn_and_reset_publishes_deleteall(graphs, room):
     assert [m.action for m in graph.received["mesh"][count].markers] == [Marker.DELETEALL]
     graph.spin_until(lambda: node.builder.keyframe_poses() == {}, "the worker to reset the map")
     assert node.counters["resets"] == 1
+
+
+def test_keyframes_are_mapped_while_a_mesh_is_extracted_and_the_stats_line_says_so(graphs, room):
+    graph = graphs(stats_period_s=0.0)  # no timer: the test asks for the stats line itself
+    graph.wait_matched()
+    node, t0 = graph.mapper, start_ns()
+    graph.publish(room[KEYFRAMES[0]], t0)
+    graph.spin_until(lambda: node.counters["keyframes"] == 1 and graph.received["mesh"], "the first mesh")
+
+    # The next extraction is held until released: marching cubes on a big map, in slow motion.
+    entered, release = threading.Event(), threading.Event()
+    extract = node.builder.mesh
+
+    def held_mesh(voxel=None):
+        entered.set()
+        release.wait(60)
+        return extract(voxel)
+
+    node.builder.mesh = held_mesh
+    graph.publish(room[KEYFRAMES[1]], t0 + 166_666_667)
+    graph.spin_until(entered.is_set, "the second keyframe's mesh to be extracted")
+    held_from = time.monotonic()
+    last_ns = t0 + 2 * 166_666_667
+    graph.publish(room[KEYFRAMES[2]], last_ns)
+    graph.spin_until(lambda: node.counters["keyframes"] == 3, "the third keyframe mapped while the mesh is held")
+    time.sleep(0.2)
+    release.set()
+    held_s = time.monotonic() - held_from
+    graph.spin_until(lambda: conv.stamp_to_ns(graph.received["mesh"][-1].markers[0].header.stamp) == last_ns,
+                     "the mesh of the third keyframe")
+    del node.builder.mesh
+
+    lines = []
+    node.get_logger = lambda: type("Log", (), {"info": staticmethod(lines.append)})
+    node._log_stats()
+    assert len(lines) == 1 and lines[0].startswith("3 keyframes mapped in the last"), lines
+    assert "of 3 received" in lines[0] and "backlog 0, dropped 0" in lines[0], lines[0]
+    published = int(re.search(r"published (\d+) meshes", lines[0]).group(1))
+    assert published == node.counters["mesh_published"] >= 3, lines[0]
+    longest = float(re.search(r"meshes \(extraction [\d.]+ s \(max ([\d.]+)\)", lines[0]).group(1))
+    assert longest >= held_s - 0.01, (lines[0], held_s)
+    node._log_stats()
+    assert len(lines) == 1  # nothing new since: no line
 
 
 def test_backlog_overflow_drops_the_oldest_keyframe_with_a_warning(graphs, room):

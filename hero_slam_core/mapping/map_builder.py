@@ -125,6 +125,7 @@ class MapBuilder:
             self._stamps: dict[int, float] = {}
             self._received: dict[int, np.ndarray] = {}  # pose as received (float32-rounded)
             self._newest: int | None = None
+            self._adjusted: int | None = None  # newest keyframe a bundle adjustment refined (or the first)
             self._since_ba = 0
             self.version = 0  # bumped whenever the map changes (a node republishes on change)
             self.last_loss = float("nan")
@@ -172,6 +173,7 @@ class MapBuilder:
                     self.field = state.field
                     self.last_loss = state.loss
                     self._remember(frame, received)
+                    self._adjusted = frame.index  # fixed: its correction is the identity
                 return
             with self.lock:
                 self.keyframes.add(device_frame, tensor)
@@ -182,6 +184,7 @@ class MapBuilder:
                 self.last_loss = self.mapper.bundle_adjust(device_frame, tensor)
                 with self.lock:
                     self._snapshot()
+                    self._adjusted = frame.index
 
     def _remember(self, frame: Frame, received: np.ndarray) -> None:
         self._received[frame.index] = received
@@ -215,15 +218,18 @@ class MapBuilder:
             return None if self._newest is None else self._stamps[self._newest]
 
     def correction(self) -> np.ndarray:
-        """map_to_odom: refined @ inv(as received) of the newest keyframe (identity before the first).
+        """map_to_odom: refined @ inv(as received) of the newest keyframe that bundle adjustment
+        has refined (identity before the first keyframe).
 
-        Applied on the left of a tracker pose it gives the pose in the refined map. Identity
-        (to rounding) while bundle adjustment has not moved the newest keyframe.
+        Applied on the left of a tracker pose it gives the pose in the refined map. A keyframe
+        still waiting for its bundle adjustment (``ba_every`` > 1, or a reader while it runs)
+        would give the identity, as if the map had no drift to correct: its predecessor's
+        correction is the better estimate, and map_to_odom does not jump back and forth.
         """
         with self.lock:
-            if self._newest is None:
+            if self._adjusted is None:
                 return np.eye(4)
-            return self._poses[self._newest] @ np.linalg.inv(self._received[self._newest])
+            return self._poses[self._adjusted] @ np.linalg.inv(self._received[self._adjusted])
 
     def mesh(self, voxel: float | None = None):
         """Coloured triangle mesh of the field (an empty trimesh before the first keyframe)."""
