@@ -11,7 +11,9 @@ microsecond, i.e. exact stamps (float seconds keep ~0.24 us at epoch times).
 Threads. The executor thread runs the callbacks (synchroniser, services); a mapping thread
 owns the MapBuilder: it decodes and checks the queued keyframes and adds them (first-frame fit,
 bundle adjustment). The queue between them is bounded (``max_backlog``): the oldest waiting
-keyframe is dropped, counted and warned about. A publishing thread extracts, publishes and saves
+keyframe is dropped, counted and warned about. When keyframes arrive faster than bundle
+adjustment runs (a CPU), ``catch_up`` adds every waiting keyframe and adjusts once, after the
+newest, so none is dropped for lack of time. A publishing thread extracts, publishes and saves
 the outputs that are due, so a keyframe never waits for marching cubes (the MapBuilder copies
 what a mesh needs under its lock and extracts it outside). Every ``stats_period_s`` the node
 logs how many keyframes it mapped, how long they waited and took, and what it published.
@@ -86,7 +88,8 @@ _MIN_VALID_DEPTH = 0.01
 MESH_FILE, CLOUD_FILE, TRAJECTORY_FILE = "mesh.ply", "cloud.ply", "keyframe_trajectory.txt"
 TOPICS = ("color", "depth", "camera_info", "pose")
 COUNTERS = ("color", "depth", "camera_info", "pose", "synced", "keyframes", "invalid", "errors", "resets",
-            "dropped_backlog", "dropped_reset", "mesh_published", "cloud_published", "map_to_odom_published")
+            "adjustments", "dropped_backlog", "dropped_reset", "mesh_published", "cloud_published",
+            "map_to_odom_published")
 
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -102,6 +105,8 @@ MAP_BUILDING_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.n
     Spec("max_backlog", 10, "keyframes waiting for the mapper; beyond it the oldest is dropped with a warning",
          minimum=1, maximum=10000),
     Spec("ba_every", 1, "keyframes per bundle adjustment (1 = after every keyframe)", minimum=1, maximum=1000),
+    Spec("catch_up", True, "when keyframes wait, add them all and bundle-adjust once, after the newest (true); "
+         "false: bundle-adjust after each, dropping the oldest beyond max_backlog", read_only=False),
     Spec("sync_warning_s", 5.0, "warn, naming the missing topics, when a keyframe stays incomplete this long (s)",
          read_only=False, minimum=0.01, maximum=3600.0),
     Spec("stats_period_s", 10.0, "log the keyframes mapped, their wait and mapping time and what was published "
@@ -197,6 +202,7 @@ class MapperNode(WorkerNode):
         self._maps = None
         self._applied_generation = 0
         self._frame_index = 0
+        self._deferred = 0  # keyframes added since the last bundle adjustment, catching up
         self._newest_input: tuple[float, Time] | None = None  # newest keyframe's seconds and message stamp
 
         # Publishing thread.
@@ -213,7 +219,7 @@ class MapperNode(WorkerNode):
         self._save_lock = threading.Lock()  # _save_due (publishing) vs save_ended_map (mapping / the slam track thread)
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
         # Seconds per keyframe waited / mapped and per mesh extracted, since the last stats line.
-        self._timings = {kind: deque(maxlen=_TIMING_SAMPLES) for kind in ("wait", "map", "mesh")}
+        self._timings = {kind: deque(maxlen=_TIMING_SAMPLES) for kind in ("wait", "adjust", "mesh")}
         self._stats_last = (time.monotonic(), Counter(self.counters))
 
         if not shared:
@@ -382,7 +388,7 @@ class MapperNode(WorkerNode):
         timings = {kind: list(samples) for kind, samples in self._timings.items()}
         for samples in self._timings.values():
             samples.clear()
-        if not delta["synced"] and not timings["map"] and not delta["mesh_published"] + delta["cloud_published"]:
+        if not delta["synced"] and not delta["keyframes"] and not delta["mesh_published"] + delta["cloud_published"]:
             return  # idle: the watchdog says what is missing
         with self._cond:
             backlog = len(self._pending)
@@ -393,10 +399,11 @@ class MapperNode(WorkerNode):
             return f"{np.median(values):.2f} s (max {max(values):.2f})" if values else "-"
 
         self.get_logger().info(
-            f"{delta['keyframes']} keyframes mapped in the last {period:.0f} s of {delta['synced']} received; "
-            f"waited {seconds('wait')}, mapping {seconds('map')} each; backlog {backlog}, dropped "
-            f"{delta['dropped_backlog']}; published {delta['mesh_published']} meshes (extraction "
-            f"{seconds('mesh')}), {delta['cloud_published']} clouds"
+            f"{delta['keyframes']} keyframes mapped in the last {period:.0f} s of {delta['synced']} received, "
+            f"waiting {seconds('wait')}; {delta['adjustments']} bundle adjustments ({seconds('adjust')} each "
+            f"with its keyframe); backlog {backlog}, dropped "
+            f"{delta['dropped_backlog']}; published: mesh {delta['mesh_published']} (extraction "
+            f"{seconds('mesh')}), cloud {delta['cloud_published']}"
         )
 
     # ------------------------------------------------------------------ mapping thread (standalone)
@@ -409,17 +416,27 @@ class MapperNode(WorkerNode):
                     return
                 generation = self._generation
                 item = self._pending.popleft() if self._applied_generation == generation else None
-            if not self._guarded("mapping", lambda: self._map_step(generation, item)):
+                behind = bool(self._pending)
+            if not self._guarded("mapping", lambda: self._map_step(generation, item, behind)):
                 return
 
-    def _map_step(self, generation: int, item: _Input | None) -> None:
+    def _map_step(self, generation: int, item: _Input | None, behind: bool) -> None:
+        """Map ``item`` (None: apply the reset); ``behind``: more keyframes wait after it."""
         if item is None:
             self._apply_reset(generation)
         elif item.generation == generation:
             self._timings["wait"].append(time.monotonic() - item.complete)
+            # Catching up, adjust after the newest waiting keyframe (at the latest after max_backlog).
+            defer = self.params["catch_up"] and behind and self._deferred < self.params["max_backlog"]
             started = time.monotonic()
-            if self._process(item):
-                self._timings["map"].append(time.monotonic() - started)
+            adjusted = self._process(item, adjust=not defer)
+            if adjusted:
+                self._deferred = 0
+                if len(self.builder) > 1:  # not the first keyframe's fit
+                    self._timings["adjust"].append(time.monotonic() - started)
+                    self.counters["adjustments"] += 1
+            elif adjusted is not None:
+                self._deferred += 1
         else:
             self.counters["dropped_reset"] += 1
 
@@ -431,6 +448,7 @@ class MapperNode(WorkerNode):
             self.save_ended_map(self.builder, "reset")
             self.builder.reset()
         self._frame_index = 0
+        self._deferred = 0
 
     def _decode(self, item: _Input) -> tuple[Frame, np.ndarray] | None:
         where = f"keyframe at t={stamp_to_ns(item.stamp) / _NS:.6f}"
@@ -486,20 +504,21 @@ class MapperNode(WorkerNode):
         self._maps = camera.undistort_maps() if camera.has_distortion else None
         return True
 
-    def _process(self, item: _Input) -> bool:
-        """Decode, check and map one keyframe; False when it was refused (warned about)."""
+    def _process(self, item: _Input, adjust: bool) -> bool | None:
+        """Decode, check and map one keyframe (``MapBuilder.add_keyframe``); whether the field was
+        fitted or adjusted, None when the keyframe was refused (warned about)."""
         decoded = self._decode(item)
         if decoded is None:
-            return False
+            return None
         frame, pose = decoded
         self._newest_input = (frame.timestamp, item.stamp)
         try:
-            self.builder.add_keyframe(frame, pose)
+            adjusted = self.builder.add_keyframe(frame, pose, adjust)
         except ValueError as exc:
             self._reject("keyframe", str(exc))
-            return False
+            return None
         self.counters["keyframes"] += 1
-        return True
+        return adjusted
 
     # ------------------------------------------------------------------ publishing thread
     def _publish_loop(self) -> None:

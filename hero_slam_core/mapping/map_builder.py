@@ -139,8 +139,13 @@ class MapBuilder:
         return len(self._poses)
 
     # ------------------------------------------------------------------ input
-    def add_keyframe(self, frame: Frame, pose: np.ndarray) -> None:
-        """Add a keyframe at its tracked pose; fit the field (first) or bundle-adjust (later).
+    def add_keyframe(self, frame: Frame, pose: np.ndarray, adjust: bool = True) -> bool:
+        """Add a keyframe at its tracked pose; fit the field (first) or bundle-adjust (later,
+        every ``ba_every`` keyframes). True when the field was fitted or adjusted.
+
+        ``adjust=False`` defers a due bundle adjustment to the next keyframe added with
+        ``adjust=True``: a mapper that fell behind adds the keyframes waiting for it and adjusts
+        once, after the newest, instead of dropping the ones it has no time to adjust for.
 
         Raises ValueError for a frame of another camera, a non-finite pose, non-finite depth
         or too little valid depth; nothing changes then.
@@ -174,17 +179,19 @@ class MapBuilder:
                     self.last_loss = state.loss
                     self._remember(frame, received)
                     self._adjusted = frame.index  # fixed: its correction is the identity
-                return
+                return True
             with self.lock:
                 self.keyframes.add(device_frame, tensor)
                 self._remember(frame, received)
             self._since_ba += 1
-            if self._since_ba >= self.ba_every:
-                self._since_ba = 0
-                self.last_loss = self.mapper.bundle_adjust(device_frame, tensor)
-                with self.lock:
-                    self._snapshot()
-                    self._adjusted = frame.index
+            if not adjust or self._since_ba < self.ba_every:
+                return False
+            self._since_ba = 0
+            self.last_loss = self.mapper.bundle_adjust(device_frame, tensor)
+            with self.lock:
+                self._snapshot()
+                self._adjusted = frame.index
+            return True
 
     def _remember(self, frame: Frame, received: np.ndarray) -> None:
         self._received[frame.index] = received
