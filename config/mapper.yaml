@@ -30,10 +30,6 @@ mapper:
     max_backlog: 10
     # Keyframes per bundle adjustment (1 = after every keyframe; 1-1000). Read-only.
     ba_every: 1
-    # When keyframes wait (bundle adjustment is slower than they arrive, as on a CPU), add them
-    # all and bundle-adjust once, after the newest (true); false: bundle-adjust after each and
-    # drop the oldest beyond max_backlog.
-    catch_up: true
     # Warn, naming the missing topics, when a keyframe stays incomplete this long (s).
     sync_warning_s: 5.0
     # Log the keyframes mapped, their wait and mapping time and what was published this often

@@ -11,9 +11,7 @@ microsecond, i.e. exact stamps (float seconds keep ~0.24 us at epoch times).
 Threads. The executor thread runs the callbacks (synchroniser, services); a mapping thread
 owns the MapBuilder: it decodes and checks the queued keyframes and adds them (first-frame fit,
 bundle adjustment). The queue between them is bounded (``max_backlog``): the oldest waiting
-keyframe is dropped, counted and warned about. When keyframes arrive faster than bundle
-adjustment runs (a CPU), ``catch_up`` adds every waiting keyframe and adjusts once, after the
-newest, so none is dropped for lack of time. A publishing thread extracts, publishes and saves
+keyframe is dropped, counted and warned about. A publishing thread extracts, publishes and saves
 the outputs that are due, so a keyframe never waits for marching cubes (the MapBuilder copies
 what a mesh needs under its lock and extracts it outside). Every ``stats_period_s`` the node
 logs how many keyframes it mapped, how long they waited and took, and what it published.
@@ -105,8 +103,6 @@ MAP_BUILDING_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.n
     Spec("max_backlog", 10, "keyframes waiting for the mapper; beyond it the oldest is dropped with a warning",
          minimum=1, maximum=10000),
     Spec("ba_every", 1, "keyframes per bundle adjustment (1 = after every keyframe)", minimum=1, maximum=1000),
-    Spec("catch_up", True, "when keyframes wait, add them all and bundle-adjust once, after the newest (true); "
-         "false: bundle-adjust after each, dropping the oldest beyond max_backlog", read_only=False),
     Spec("sync_warning_s", 5.0, "warn, naming the missing topics, when a keyframe stays incomplete this long (s)",
          read_only=False, minimum=0.01, maximum=3600.0),
     Spec("stats_period_s", 10.0, "log the keyframes mapped, their wait and mapping time and what was published "
@@ -202,7 +198,6 @@ class MapperNode(WorkerNode):
         self._maps = None
         self._applied_generation = 0
         self._frame_index = 0
-        self._deferred = 0  # keyframes added since the last bundle adjustment, catching up
         self._newest_input: tuple[float, Time] | None = None  # newest keyframe's seconds and message stamp
 
         # Publishing thread.
@@ -416,27 +411,19 @@ class MapperNode(WorkerNode):
                     return
                 generation = self._generation
                 item = self._pending.popleft() if self._applied_generation == generation else None
-                behind = bool(self._pending)
-            if not self._guarded("mapping", lambda: self._map_step(generation, item, behind)):
+            if not self._guarded("mapping", lambda: self._map_step(generation, item)):
                 return
 
-    def _map_step(self, generation: int, item: _Input | None, behind: bool) -> None:
-        """Map ``item`` (None: apply the reset); ``behind``: more keyframes wait after it."""
+    def _map_step(self, generation: int, item: _Input | None) -> None:
+        """Map ``item`` (None: apply the reset)."""
         if item is None:
             self._apply_reset(generation)
         elif item.generation == generation:
             self._timings["wait"].append(time.monotonic() - item.complete)
-            # Catching up, adjust after the newest waiting keyframe (at the latest after max_backlog).
-            defer = self.params["catch_up"] and behind and self._deferred < self.params["max_backlog"]
             started = time.monotonic()
-            adjusted = self._process(item, adjust=not defer)
-            if adjusted:
-                self._deferred = 0
-                if len(self.builder) > 1:  # not the first keyframe's fit
-                    self._timings["adjust"].append(time.monotonic() - started)
-                    self.counters["adjustments"] += 1
-            elif adjusted is not None:
-                self._deferred += 1
+            if self._process(item) and len(self.builder) > 1:  # adjusted (not the first keyframe's fit)
+                self._timings["adjust"].append(time.monotonic() - started)
+                self.counters["adjustments"] += 1
         else:
             self.counters["dropped_reset"] += 1
 
@@ -448,7 +435,6 @@ class MapperNode(WorkerNode):
             self.save_ended_map(self.builder, "reset")
             self.builder.reset()
         self._frame_index = 0
-        self._deferred = 0
 
     def _decode(self, item: _Input) -> tuple[Frame, np.ndarray] | None:
         where = f"keyframe at t={stamp_to_ns(item.stamp) / _NS:.6f}"
@@ -504,19 +490,19 @@ class MapperNode(WorkerNode):
         self._maps = camera.undistort_maps() if camera.has_distortion else None
         return True
 
-    def _process(self, item: _Input, adjust: bool) -> bool | None:
+    def _process(self, item: _Input) -> bool:
         """Decode, check and map one keyframe (``MapBuilder.add_keyframe``); whether the field was
-        fitted or adjusted, None when the keyframe was refused (warned about)."""
+        fitted or adjusted (False too when the keyframe was refused, warned about)."""
         decoded = self._decode(item)
         if decoded is None:
-            return None
+            return False
         frame, pose = decoded
         self._newest_input = (frame.timestamp, item.stamp)
         try:
-            adjusted = self.builder.add_keyframe(frame, pose, adjust)
+            adjusted = self.builder.add_keyframe(frame, pose)
         except ValueError as exc:
             self._reject("keyframe", str(exc))
-            return None
+            return False
         self.counters["keyframes"] += 1
         return adjusted
 

@@ -331,43 +331,13 @@ def test_keyframes_are_mapped_while_a_mesh_is_extracted_and_the_stats_line_says_
     node._log_stats()
     assert len(lines) == 1 and lines[0].startswith("3 keyframes mapped in the last"), lines
     assert "of 3 received" in lines[0] and "backlog 0, dropped 0" in lines[0], lines[0]
+    assert "; 2 bundle adjustments (" in lines[0], lines[0]  # the first keyframe is a fit, not one
     published = int(re.search(r"published: mesh (\d+)", lines[0]).group(1))
     assert published == node.counters["mesh_published"] >= 3, lines[0]
     longest = float(re.search(r"mesh \d+ \(extraction [\d.]+ s \(max ([\d.]+)\)", lines[0]).group(1))
     assert longest >= held_s - 0.01, (lines[0], held_s)
     node._log_stats()
     assert len(lines) == 1  # nothing new since: no line
-
-
-@pytest.mark.parametrize("catch_up", [True, False])
-def test_a_mapper_behind_adds_the_waiting_keyframes_and_adjusts_once(graphs, room, catch_up):
-    graph = graphs(catch_up=catch_up, mesh_period_s=0.0, cloud_period_s=0.0)
-    graph.wait_matched()
-    node, t0 = graph.mapper, start_ns()
-    graph.publish(room[0], t0)
-    graph.spin_until(lambda: node.counters["keyframes"] == 1, "the first keyframe's fit")
-
-    # The next keyframe's bundle adjustment is held: two more keyframes arrive meanwhile.
-    entered, release = threading.Event(), threading.Event()
-    add = node.builder.add_keyframe
-
-    def held_add(frame, pose, adjust=True):
-        entered.set()
-        release.wait(60)
-        return add(frame, pose, adjust)
-
-    node.builder.add_keyframe = held_add
-    graph.publish(room[5], t0 + 1000)
-    graph.spin_until(entered.is_set, "the second keyframe to be mapped")
-    graph.publish(room[3], t0 + 2000)
-    graph.publish(room[8], t0 + 3000)
-    release.set()
-    graph.spin_until(lambda: node.counters["keyframes"] == 4, "the waiting keyframes")
-    del node.builder.add_keyframe
-    assert node.counters["dropped_backlog"] == 0
-    # Catching up: keyframe 3 is added without adjusting, keyframe 8 (the newest) adjusts once.
-    assert node.counters["adjustments"] == (2 if catch_up else 3)
-    assert sorted(node.builder.keyframe_poses()) == [0, 1, 2, 3]  # frame indices, in arrival order
 
 
 def test_backlog_overflow_drops_the_oldest_keyframe_with_a_warning(graphs, room):

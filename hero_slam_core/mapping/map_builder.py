@@ -139,13 +139,9 @@ class MapBuilder:
         return len(self._poses)
 
     # ------------------------------------------------------------------ input
-    def add_keyframe(self, frame: Frame, pose: np.ndarray, adjust: bool = True) -> bool:
+    def add_keyframe(self, frame: Frame, pose: np.ndarray) -> bool:
         """Add a keyframe at its tracked pose; fit the field (first) or bundle-adjust (later,
         every ``ba_every`` keyframes). True when the field was fitted or adjusted.
-
-        ``adjust=False`` defers a due bundle adjustment to the next keyframe added with
-        ``adjust=True``: a mapper that fell behind adds the keyframes waiting for it and adjusts
-        once, after the newest, instead of dropping the ones it has no time to adjust for.
 
         Raises ValueError for a frame of another camera, a non-finite pose, non-finite depth
         or too little valid depth; nothing changes then.
@@ -184,7 +180,7 @@ class MapBuilder:
                 self.keyframes.add(device_frame, tensor)
                 self._remember(frame, received)
             self._since_ba += 1
-            if not adjust or self._since_ba < self.ba_every:
+            if self._since_ba < self.ba_every:
                 return False
             self._since_ba = 0
             self.last_loss = self.mapper.bundle_adjust(device_frame, tensor)
