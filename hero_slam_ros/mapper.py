@@ -380,9 +380,8 @@ class MapperNode(WorkerNode):
         counts = Counter(self.counters)
         self._stats_last = (now, counts)
         delta = counts - before
-        timings = {kind: list(samples) for kind, samples in self._timings.items()}
-        for samples in self._timings.values():
-            samples.clear()
+        # popleft is atomic: a timing the other threads append meanwhile waits for the next line.
+        timings = {kind: [samples.popleft() for _ in range(len(samples))] for kind, samples in self._timings.items()}
         if not delta["synced"] and not delta["keyframes"] and not delta["mesh_published"] + delta["cloud_published"]:
             return  # idle: the watchdog says what is missing
         with self._cond:
