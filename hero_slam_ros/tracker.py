@@ -281,6 +281,7 @@ class TrackerNode(WorkerNode):
         self._latency_ms: deque[float] = deque(maxlen=128)  # the last few seconds
         self._stamp_age_ms: deque[float] = deque(maxlen=128)  # image stamp to odometry publish, node clock
         self._track_ms: deque[float] = deque(maxlen=128)
+        self._handoff_ms: deque[float] = deque(maxlen=128)  # slam: a keyframe's wait for the mapping queue
 
         qos = qos_profile(p["qos"], p["queue_size"])
         self._inputs = {
@@ -501,11 +502,14 @@ class TrackerNode(WorkerNode):
         track = (f"{np.median(self._track_ms):.0f} (p90 {np.percentile(self._track_ms, 90):.0f})"
                  if self._track_ms else "-")
         states = ", ".join(f"{s} {delta[f'state_{s}']}" for s in ("ok", "weak", "lost") if delta[f"state_{s}"])
+        handoff = (f", mapping hand-off {np.median(self._handoff_ms):.0f} ms (max {max(self._handoff_ms):.0f})"
+                   if self._handoff_ms else "")
         self.get_logger().info(
             f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received "
             f"({states or 'none tracked'}); dropped in the last {period:.0f} s: {sum(dropped.values())} "
             f"({', '.join(f'{k} {v}' for k, v in dropped.items())}); median track {track} ms, "
             f"stamp-to-odometry {latency['stamp_to_odometry']} ms, sync-to-publish {latency['sync_to_publish']} ms"
+            f"{handoff}"
         )
 
     # ------------------------------------------------------------------ worker threads
@@ -733,6 +737,8 @@ class TrackerNode(WorkerNode):
         self._latency_ms.append(1000 * (time.monotonic() - item.synced_at))
         if "track_ms" in result.timings_ms:
             self._track_ms.append(result.timings_ms["track_ms"])
+        if self._slam.uses_field and result.timings_ms.get("map_ms", 0.0) > 0.0:  # handed to mapping
+            self._handoff_ms.append(result.timings_ms["map_ms"])
 
     def _publish_keyframe(self, frame: Frame, pose: PoseStamped, child: str) -> None:
         """Undistorted colour (rgb8), depth (32FC1 m), their camera and the pose, one stamp for all."""

@@ -83,6 +83,17 @@ def check_params_file(path: Path, node_name: str, specs) -> None:
             assert lines[i - 1].lstrip().startswith("#"), f"no comment above '{line.strip()}'"
 
 
+def stats_lines(node) -> list[str]:
+    """What the node's periodic stats line (``_log_stats``) logs now, read off its info calls."""
+    lines: list[str] = []
+    node.get_logger = lambda: type("StatsLog", (), {"info": staticmethod(lines.append)})
+    try:
+        node._log_stats()
+    finally:
+        del node.get_logger
+    return lines
+
+
 def start_ns() -> int:
     """Stamps near the wall clock (the nodes judge stale inputs on their clock), odd nanoseconds."""
     return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789

@@ -24,7 +24,13 @@ from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
+from rosgraph import (
+    NodeGraph,
+    check_params_file,
+    interrupt_when_ready,
+    start_ns,
+    stats_lines,
+)
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -326,9 +332,7 @@ def test_keyframes_are_mapped_while_a_mesh_is_extracted_and_the_stats_line_says_
                      "the mesh of the third keyframe")
     del node.builder.mesh
 
-    lines = []
-    node.get_logger = lambda: type("Log", (), {"info": staticmethod(lines.append)})
-    node._log_stats()
+    lines = stats_lines(node)
     assert len(lines) == 1 and lines[0].startswith("3 keyframes mapped in the last"), lines
     assert "of 3 received" in lines[0] and "backlog 0, dropped 0" in lines[0], lines[0]
     assert "; 2 bundle adjustments (" in lines[0], lines[0]  # the first keyframe is a fit, not one
@@ -336,8 +340,7 @@ def test_keyframes_are_mapped_while_a_mesh_is_extracted_and_the_stats_line_says_
     assert published == node.counters["mesh_published"] >= 3, lines[0]
     longest = float(re.search(r"mesh \d+ \(extraction [\d.]+ s \(max ([\d.]+)\)", lines[0]).group(1))
     assert longest >= held_s - 0.01, (lines[0], held_s)
-    node._log_stats()
-    assert len(lines) == 1  # nothing new since: no line
+    assert stats_lines(node) == []  # nothing new since: no line
 
 
 def test_backlog_overflow_drops_the_oldest_keyframe_with_a_warning(graphs, room):

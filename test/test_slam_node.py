@@ -6,6 +6,7 @@ spin on one executor as ``hero-slam-slam`` runs them.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import threading
@@ -23,7 +24,13 @@ from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
+from rosgraph import (
+    NodeGraph,
+    check_params_file,
+    interrupt_when_ready,
+    start_ns,
+    stats_lines,
+)
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
@@ -158,6 +165,11 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
         truth = first @ frame.gt_pose
         assert np.linalg.norm(odometry_pose(msg)[:3, 3] - truth[:3, 3]) < 0.02, conv.stamp_to_seconds(msg.header.stamp)
     assert tracker.counters["state_lost"] == 0 and tracker.counters["keyframes"] == 3  # frames 0, 5, 10
+    # The stats line says how long keyframes waited for the mapping thread's queue.
+    lines = stats_lines(tracker)
+    assert len(lines) == 1 and "frames/s tracked" in lines[0], lines
+    wait = re.search(r"mapping hand-off (\d+) ms \(max (\d+)\)$", lines[0])
+    assert wait and int(wait.group(1)) <= int(wait.group(2)), lines[0]
 
     # The mapper publishes the tracker's map: mesh on the room's surfaces, cloud, map_to_odom.
     newest_ns = t0 + 10 * PERIOD_NS

@@ -26,7 +26,13 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
-from rosgraph import NodeGraph, check_params_file, interrupt_when_ready, start_ns
+from rosgraph import (
+    NodeGraph,
+    check_params_file,
+    interrupt_when_ready,
+    start_ns,
+    stats_lines,
+)
 from sensor_msgs.msg import CameraInfo, Image
 
 from hero_slam_core.config import config_path
@@ -190,6 +196,8 @@ def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, 
     assert conv.camera_from_info(got["keyframe/camera_info"][0]) == room[0].camera
     np.testing.assert_allclose(position(got["keyframe/pose"][1]), position(got["pose"][5]))
     assert graph.tracker.counters["keyframes"] == 2
+    lines = stats_lines(graph.tracker)  # no field in a feature_metric tracker: nothing is handed to mapping
+    assert len(lines) == 1 and "frames/s tracked" in lines[0] and "mapping hand-off" not in lines[0], lines
     assert set(graph.tracker.warnings) <= {"no_sync"}  # which a slow discovery (> 5 s on a loaded machine) raises
 
     graph.close()  # destroy_node writes the trajectory
