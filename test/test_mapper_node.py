@@ -343,6 +343,42 @@ def test_keyframes_are_mapped_while_a_mesh_is_extracted_and_the_stats_line_says_
     assert stats_lines(node) == []  # nothing new since: no line
 
 
+def test_a_mesh_extracted_before_a_reset_is_not_published_after_it(graphs, room):
+    graph = graphs()
+    graph.wait_matched()
+    node, t0 = graph.mapper, start_ns()
+    graph.publish(room[0], t0)
+    graph.spin_until(lambda: node.counters["keyframes"] == 1 and graph.received["mesh"], "the first mesh")
+
+    # The next mesh is extracted from the old map, then held until the reset has been applied.
+    entered, release = threading.Event(), threading.Event()
+    builder = node.builder
+    extract = builder.mesh
+
+    def held_mesh(voxel=None):
+        mesh = extract(voxel)
+        entered.set()
+        release.wait(60)
+        return mesh
+
+    builder.mesh = held_mesh
+    graph.publish(room[5], t0 + 1000)
+    graph.spin_until(entered.is_set, "a mesh of the two-keyframe map")
+    published = node.counters["mesh_published"]
+    assert graph.call("reset").success
+    graph.spin_until(lambda: builder.keyframe_poses() == {} and builder.generation == 2, "the reset applied")
+    release.set()
+    graph.spin_for(0.5)
+    del builder.mesh
+    assert node.counters["mesh_published"] == published  # the old map's mesh was dropped
+    assert [m.action for m in graph.received["mesh"][-1].markers] == [Marker.DELETEALL]
+
+    graph.publish(room[10], t0 + 2000)  # the next map is published as usual
+    graph.spin_until(lambda: graph.received["mesh"][-1].markers[-1].action == Marker.ADD
+                     and conv.stamp_to_ns(graph.received["mesh"][-1].markers[-1].header.stamp) == t0 + 2000,
+                     "the new map's mesh")
+
+
 def test_backlog_overflow_drops_the_oldest_keyframe_with_a_warning(graphs, room):
     graph = graphs(max_backlog=1, mesh_period_s=0.0, cloud_period_s=0.0)
     graph.wait_matched()
