@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+import torch
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.clock import Clock, ClockType
@@ -508,6 +509,9 @@ class MapperNode(WorkerNode):
     # ------------------------------------------------------------------ publishing thread
     def _publish_loop(self) -> None:
         """Publish and save the map as it changes; clear the outputs when it is reset or replaced."""
+        # Meshing is the process's least urgent work: one intra-op thread for it (the setting is
+        # per thread), so that bundle adjustment and, in the slam executable, tracking keep a core.
+        torch.set_num_threads(1)
         while True:
             with self._cond:
                 if not self._stop:

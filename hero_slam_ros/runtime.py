@@ -134,7 +134,7 @@ class WorkerNode(WarningsMixin, Node):
         not bad input: counted in the subclass's ``counters["errors"]`` and logged with its traceback."""
         try:
             step()
-        except Exception as exc:  # noqa: BLE001 - the node keeps running on the next frame
+        except Exception as exc:  # noqa: BLE001 - the node goes on with the next step
             if self._stop or not self.context.ok():
                 return False
             self.counters["errors"] += 1

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+import torch
 import trimesh
 import yaml
 from geometry_msgs.msg import TransformStamped
@@ -377,6 +378,18 @@ def test_a_mesh_extracted_before_a_reset_is_not_published_after_it(graphs, room)
     graph.spin_until(lambda: graph.received["mesh"][-1].markers[-1].action == Marker.ADD
                      and conv.stamp_to_ns(graph.received["mesh"][-1].markers[-1].header.stamp) == t0 + 2000,
                      "the new map's mesh")
+
+
+def test_meshing_runs_on_one_intra_op_thread_and_leaves_the_other_threads_theirs(graphs):
+    before = torch.get_num_threads()
+    graph = graphs()
+    node, seen = graph.mapper, []
+    step = node._publish_step
+    node._publish_step = lambda: (seen.append(torch.get_num_threads()), step())
+    graph.spin_until(lambda: seen, "a step of the publishing thread")
+    del node._publish_step
+    assert seen[0] == 1
+    assert torch.get_num_threads() == before  # per thread: bundle adjustment and tracking keep theirs
 
 
 def test_backlog_overflow_drops_the_oldest_keyframe_with_a_warning(graphs, room):
