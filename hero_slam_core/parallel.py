@@ -14,6 +14,8 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
+import torch
+
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 _THIS_THREAD = threading.local()  # .inline: this thread runs in_background's jobs itself
@@ -27,6 +29,13 @@ def shared_pool(workers: int) -> ThreadPoolExecutor:
         if pool is None:
             pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix=f"hero-slam-{workers}")
         return pool
+
+
+def use_intra_op_threads(threads: int) -> None:
+    """Give the calling thread ``threads`` of torch's intra-op threads (0: leave torch's default).
+    The count is a per-thread setting (OpenMP's), so each thread that does the work sets it."""
+    if threads > 0 and torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
 
 
 def run_inline_on_this_thread() -> None:

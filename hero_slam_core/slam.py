@@ -33,7 +33,7 @@ from .mapping.bounds import configured_bounds
 from .mapping.export import MeshSource, keyframe_cloud
 from .mapping.map_builder import initialise_map, map_mesh
 from .mapping.mapper import Mapper
-from .parallel import in_background
+from .parallel import in_background, use_intra_op_threads
 from .pose_log import GrowingArray, PoseLog
 from .tracking.correspondence import (
     Association,
@@ -130,8 +130,7 @@ class Slam:
         self.cfg = cfg
         self.camera = camera
         self.device = resolve_device(cfg.device)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
+        use_intra_op_threads(self.cfg.threads)  # per thread: a node prepares, tracks and maps on three
         self.bounds = bounds if bounds is not None else configured_bounds(cfg.scene.bounds)
         self.extra_terms = list(extra_terms or [])
         profile = cfg.tracking.profile
@@ -244,6 +243,7 @@ class Slam:
         ``process`` calls it; a live node calls it for the next frame in another thread while
         ``process`` tracks this one (the front-end's detector is used by this method only).
         """
+        use_intra_op_threads(self.cfg.threads)
         start = time.perf_counter()
         valid = float((frame.depth > 0).mean())
         finite = bool(np.isfinite(frame.depth).all())
@@ -267,6 +267,7 @@ class Slam:
         """Track one frame (raw or from :meth:`prepare`) and update the map; ``initial_pose``
         fixes the first frame's pose."""
         self._raise_worker_error()
+        use_intra_op_threads(self.cfg.threads)
         prepared = frame if isinstance(frame, PreparedFrame) else self.prepare(frame)
         frame, device_frame, features = prepared.frame, prepared.device_frame, prepared.features
         if device_frame is None:
@@ -531,6 +532,7 @@ class Slam:
             self.version += 1
 
     def _mapping_loop(self) -> None:
+        use_intra_op_threads(self.cfg.threads)
         while True:
             item = self._queue.get()
             if item is None:

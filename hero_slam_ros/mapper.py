@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
-import torch
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.clock import Clock, ClockType
@@ -51,6 +50,7 @@ from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import write_cloud_ply, write_mesh_ply, write_tum_trajectory
 from hero_slam_core.mapping.map_builder import MapBuilder
 from hero_slam_core.mapping.map_view import MapView
+from hero_slam_core.parallel import use_intra_op_threads
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
 from .conversions import (
@@ -509,9 +509,9 @@ class MapperNode(WorkerNode):
     # ------------------------------------------------------------------ publishing thread
     def _publish_loop(self) -> None:
         """Publish and save the map as it changes; clear the outputs when it is reset or replaced."""
-        # Meshing is the process's least urgent work: one intra-op thread for it (the setting is
-        # per thread), so that bundle adjustment and, in the slam executable, tracking keep a core.
-        torch.set_num_threads(1)
+        # Meshing is the process's least urgent work: one intra-op thread for it, so that bundle
+        # adjustment and, in the slam executable, tracking keep a core.
+        use_intra_op_threads(1)
         while True:
             with self._cond:
                 if not self._stop:

@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 
 from hero_slam_core import runner
 from hero_slam_core.config import config_path, load_config
@@ -15,6 +16,7 @@ from hero_slam_core.datasets.synthetic import generate_sequence
 from hero_slam_core.evaluation import ate
 from hero_slam_core.io import read_tum_trajectory
 from hero_slam_core.keyframes import KeyframeDatabase
+from hero_slam_core.mapping.mapper import Mapper
 from hero_slam_core.runner import run_sequence
 from hero_slam_core.slam import Slam
 
@@ -63,6 +65,35 @@ def test_background_mapping_matches_frame_count_and_keyframes(tiny):
     assert len(slam.keyframes) == 3  # frames 0, 5, 10
     assert np.all(np.isfinite(poses))
     assert slam.mapper.iterations_run == 20 + 2 * 2  # first-frame fit + two bundle adjustments
+
+
+def test_the_threads_setting_holds_on_every_thread_the_slam_works_on(tiny, monkeypatch):
+    """torch's intra-op thread count is per thread: a node builds, tracks and maps on different ones."""
+    before = torch.get_num_threads()
+    threads = 3 if before != 3 else 2
+    cfg = quick_config(background=True)
+    cfg.threads = threads
+    seen = {"track": [], "map": []}
+    adjust = Mapper.bundle_adjust
+    monkeypatch.setattr(Mapper, "bundle_adjust",
+                        lambda self, *a: (seen["map"].append(torch.get_num_threads()), adjust(self, *a))[1])
+    try:
+        slam = Slam(cfg, tiny.camera, bounds=tiny.scene_bounds)
+        torch.set_num_threads(before)  # the builder's thread, back as it was
+
+        def track():
+            for i in range(len(tiny)):
+                slam.process(tiny[i], initial_pose=tiny[i].gt_pose if i == 0 else None)
+                seen["track"].append(torch.get_num_threads())
+
+        worker = threading.Thread(target=track)
+        worker.start()
+        worker.join()
+        slam.finish()
+    finally:
+        torch.set_num_threads(before)
+    assert seen["track"] == [threads] * len(tiny) and seen["map"] == [threads] * 2
+    assert torch.get_num_threads() == before
 
 
 class OwnedLock:

@@ -31,6 +31,7 @@ from ..field import SceneField
 from ..frames import DeviceFrame
 from ..geometry import PinholeCamera
 from ..keyframes import KeyframeDatabase
+from ..parallel import use_intra_op_threads
 from .bounds import bounds_from_frames, configured_bounds
 from .export import MeshSource, extract_mesh, keyframe_cloud
 from .mapper import Mapper
@@ -157,6 +158,7 @@ class MapBuilder:
         if valid < _MIN_VALID_DEPTH:
             raise ValueError(f"keyframe {frame.index}: only {valid:.1%} of its pixels have depth")
         with self._writer:
+            use_intra_op_threads(self.cfg.threads)  # per thread: the caller's
             device_frame = DeviceFrame.from_frame(frame, self.device)
             tensor = torch.as_tensor(pose, dtype=torch.float32, device=self.device)
             received = tensor.cpu().numpy().astype(np.float64)
