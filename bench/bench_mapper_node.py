@@ -94,12 +94,15 @@ def main() -> None:
     parser.add_argument("sequence", type=Path)
     parser.add_argument("--seconds", type=float, default=90.0)
     parser.add_argument("--rate", type=float, default=30.0, help="frame rate of the stream the keyframes come from")
-    parser.add_argument("--every", type=int, default=5, help="a keyframe every N frames (the tracker's keyframes.every)")
+    parser.add_argument("--every", type=int, default=5,
+                        help="a keyframe every N frames (the tracker's keyframes.every)")
     parser.add_argument("--frames", type=int, default=600, help="frames of the sequence played back and forth")
     parser.add_argument("--warmup", type=float, default=20.0, help="seconds of keyframes before measuring")
     parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="a mapper parameter (repeatable), e.g. mesh_period_s:=0.0")
     args = parser.parse_args()
+    if args.every < 1 or args.rate <= 0 or args.seconds <= 0:
+        parser.error("--every must be at least 1, --rate and --seconds positive")
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
     frames = [sequence[i] for i in range(0, len(sequence), args.every)]
@@ -167,7 +170,8 @@ def main() -> None:
     mapped = int((stamps >= measured_from).sum())
     print(f"mapper: keyframes every {args.every} frames of {args.rate:g} Hz ({1 / period:.1f}/s) for "
           f"{args.seconds:g} s after {args.warmup:g} s, 640x480, cpu; parameters {' '.join(args.param) or 'defaults'}")
-    print(f"  keyframes sent {sent}, mapped {mapped} ({mapped / args.seconds:.2f}/s, {100 * mapped / max(sent, 1):.0f} %)")
+    print(f"  keyframes sent {sent}, mapped {mapped} ({mapped / args.seconds:.2f}/s, "
+          f"{100 * mapped / max(sent, 1):.0f} %)")
     for name, got in arrivals.items():
         ages = np.array([age for when, age in got if when >= warmup_end]) / 1e9
         if len(ages):

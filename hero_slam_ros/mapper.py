@@ -216,7 +216,6 @@ class MapperNode(WorkerNode):
         self._publish_lock = threading.Lock()  # mesh publishing vs the reset service's DELETEALL
         # Seconds per keyframe waited / mapped and per mesh extracted, since the last stats line.
         self._timings = {kind: deque(maxlen=_TIMING_SAMPLES) for kind in ("wait", "adjust", "mesh")}
-        self._stats_last = (time.monotonic(), Counter(self.counters))
 
         if not shared:
             qos = qos_profile("reliable", p["queue_size"])
@@ -376,18 +375,13 @@ class MapperNode(WorkerNode):
 
     # ------------------------------------------------------------------ stats (executor thread)
     def _log_stats(self) -> None:
-        now = time.monotonic()
-        since, before = self._stats_last
-        counts = Counter(self.counters)
-        self._stats_last = (now, counts)
-        delta = counts - before
+        period, delta = self._stats_window(Counter(self.counters))
         # popleft is atomic: a timing the other threads append meanwhile waits for the next line.
         timings = {kind: [samples.popleft() for _ in range(len(samples))] for kind, samples in self._timings.items()}
         if not delta["synced"] and not delta["keyframes"] and not delta["mesh_published"] + delta["cloud_published"]:
             return  # idle: the watchdog says what is missing
         with self._cond:
             backlog = len(self._pending)
-        period = now - since
 
         def seconds(kind: str) -> str:
             values = timings[kind]

@@ -111,6 +111,7 @@ class WorkerNode(WarningsMixin, Node):
         self._cond = threading.Condition()
         self._stop = False
         self._warning_log = WarningLog(self.get_logger())
+        self._stats_last: tuple[float, Counter] = (time.monotonic(), Counter())  # see _stats_window
         try:
             self._setup()
         except BaseException:
@@ -128,6 +129,14 @@ class WorkerNode(WarningsMixin, Node):
         worker = threading.Thread(target=target, name=name, daemon=True)
         self._workers.append(worker)
         worker.start()
+
+    def _stats_window(self, counts: Counter) -> tuple[float, Counter]:
+        """Seconds since the previous stats line and how much ``counts`` (the counters as of now)
+        grew since then; the next line is measured from here."""
+        now = time.monotonic()
+        since, before = self._stats_last
+        self._stats_last = (now, counts)
+        return now - since, counts - before
 
     def _guarded(self, stage: str, step) -> bool:
         """Run one step of a worker loop; False when the worker should end. An exception is a bug,

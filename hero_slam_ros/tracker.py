@@ -313,7 +313,6 @@ class TrackerNode(WorkerNode):
         # Steady clock: the watchdog and the statistics keep running while a bag is paused.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=steady)
-        self._stats_last = (time.monotonic(), Counter())
         if p["stats_period_s"] > 0:
             self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
 
@@ -487,15 +486,11 @@ class TrackerNode(WorkerNode):
                 "sync_to_publish": float(np.median(self._latency_ms)) if self._latency_ms else math.nan}
 
     def _log_stats(self) -> None:
-        now = time.monotonic()
-        since, before = self._stats_last
         counts = Counter(self.counters)
         counts["dropped_sync"] = self._sync_dropped + sum(self._sync.dropped.values())
-        self._stats_last = (now, counts)
-        delta = counts - before
+        period, delta = self._stats_window(counts)
         if not delta["color"] and not delta["processed"]:
             return  # nothing arrived: the watchdog says what is missing
-        period = now - since
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
         dropped["invalid"] = delta["invalid"]
         latency = {k: "-" if math.isnan(v) else f"{v:.0f}" for k, v in self.latency_ms().items()}
