@@ -14,7 +14,7 @@ outputs received and their age when they arrived (arrival wall time - stamp: the
 keyframe in them), the quality of the mesh it saved on shutdown against the depth of every
 keyframe it was sent, back-projected at the true poses (accuracy: mean distance of mesh
 surface samples to those points; completion: share of those points within 5 cm of the mesh),
-and the node's own stats lines.
+the node's own stats lines and what it said on /diagnostics.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 import rclpy
 import torch
 import trimesh
+from diagnostics_tally import DiagnosticsTally
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -136,6 +137,8 @@ def main() -> None:
 
     for name, kind in OUTPUTS.items():
         node.create_subscription(kind, name, lambda msg, name=name: record(name, msg), latched)
+    warmup_end = end = float("inf")  # set when the stream starts
+    diagnostics = DiagnosticsTally(node, lambda: warmup_end <= time.monotonic() < end)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 60
@@ -184,6 +187,8 @@ def main() -> None:
     print(f"  saved mesh: {mesh_quality(read_mesh(save_dir / 'mesh.ply'), reference_points(frames, sequence.camera))}")
     for line in stats[-3:]:
         print(f"  node: {line}")
+    for line in diagnostics.report():
+        print(f"  {line}")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ own process (as a user runs it, default profile, live mode: newest frame while b
 bench records every odometry message: latency = receive wall time - image stamp (publish time
 to odometry delivery, synchronisation and transport included), the achieved odometry rate, the
 frames the tracker dropped (input frames without odometry), and the tracker process's resident
-memory every 5 s (flat = no unbounded queue). ``--jitter-ms`` offsets depth stamps from colour
+memory every 5 s (flat = no unbounded queue), and what the node said on /diagnostics meanwhile
+(statuses per level, the commonest problems). ``--jitter-ms`` offsets depth stamps from colour
 stamps (unsynchronised cameras; the synchroniser then waits for the next colour frame).
 ``--watch-map`` subscribes the ``mesh`` and ``cloud`` topics as RViz does (the slam executable
 then extracts and publishes them, which costs it CPU) and reports how often each arrived.
@@ -29,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from diagnostics_tally import DiagnosticsTally
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -111,6 +113,8 @@ def main() -> None:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         for name, kind in (("mesh", MarkerArray), ("cloud", PointCloud2)):
             node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched)
+    measuring = [False]
+    diagnostics = DiagnosticsTally(node, lambda: measuring[0])
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 60
@@ -139,6 +143,7 @@ def main() -> None:
             if now >= warmup_end:
                 if measured_from is None:
                     measured_from = (len(latencies), now)
+                    measuring[0] = True
                 measured_sent += 1
             next_send += 1.0 / args.rate
         if now >= next_memory and now >= warmup_end:
@@ -163,6 +168,8 @@ def main() -> None:
             print(f"  {name}: {len(times)} received{every}")
     print(f"  tracker RSS every 5 s (MB): {' '.join(f'{m:.0f}' for m in memory)}")
     print(f"  RSS growth first -> last: {memory[-1] - memory[0]:+.0f} MB" if len(memory) > 1 else "")
+    for line in diagnostics.report():
+        print(f"  {line}")
     tracker.send_signal(2)
     tracker.wait(timeout=30)
     node.destroy_node()

@@ -58,3 +58,6 @@ mapper:
     # often (s), atomically: a mapper that is killed (no shutdown) keeps its map up to then;
     # 0.0 = only on shutdown.
     save_period_s: 60.0
+    # Publish the node's health (diagnostic_msgs/DiagnosticArray: OK / WARN / ERROR, the reason,
+    # the map's size, what was published) on /diagnostics this often (s); 0.0 = never. Read-only.
+    diagnostics_period_s: 1.0

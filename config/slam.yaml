@@ -72,6 +72,9 @@ tracker:
     sync_warning_s: 5.0
     # Log the tracked rate, dropped frames and latency this often (s); 0.0 = never. Read-only.
     stats_period_s: 5.0
+    # Publish the node's health (diagnostic_msgs/DiagnosticArray: OK / WARN / ERROR, the reason,
+    # rates and latency) on /diagnostics this often (s); 0.0 = never. Read-only.
+    diagnostics_period_s: 1.0
     # Colour stamps going backwards (a restarted bag): reset = start a new trajectory, skip =
     # ignore frames until the stamps pass the last one.
     on_time_jump: reset
@@ -107,3 +110,6 @@ mapper:
     # often (s), atomically: a mapper that is killed (no shutdown) keeps its map up to then;
     # 0.0 = only on shutdown.
     save_period_s: 60.0
+    # Publish the node's health (diagnostic_msgs/DiagnosticArray: OK / WARN / ERROR, the reason,
+    # the map's size, what was published) on /diagnostics this often (s); 0.0 = never. Read-only.
+    diagnostics_period_s: 1.0

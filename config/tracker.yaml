@@ -66,6 +66,9 @@ tracker:
     sync_warning_s: 5.0
     # Log the tracked rate, dropped frames and latency this often (s); 0.0 = never. Read-only.
     stats_period_s: 5.0
+    # Publish the node's health (diagnostic_msgs/DiagnosticArray: OK / WARN / ERROR, the reason,
+    # rates and latency) on /diagnostics this often (s); 0.0 = never. Read-only.
+    diagnostics_period_s: 1.0
     # Colour stamps going backwards (a restarted bag): reset = start a new trajectory, skip =
     # ignore frames until the stamps pass the last one.
     on_time_jump: reset

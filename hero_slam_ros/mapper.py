@@ -64,6 +64,7 @@ from .conversions import (
     stamp_to_ns,
     transform_stamped,
 )
+from .diagnostics import DIAGNOSTICS_SPEC, WARN, Health
 from .mesh_markers import delete_all_markers, serialized_mesh_markers
 from .parameters import (
     NodeParameters,
@@ -126,6 +127,7 @@ MAP_OUTPUT_SPECS: list[Spec] = [
     Spec("save_period_s", 60.0, "while the map changes, also write mesh.ply and keyframe_trajectory.txt into "
          "save_dir this often (s), atomically, so a mapper that is killed keeps its map up to then; 0.0 = only "
          "on shutdown", read_only=False, minimum=0.0, maximum=86400.0),
+    DIAGNOSTICS_SPEC,
 ]
 MAPPER_SPECS = MAP_BUILDING_SPECS + MAP_OUTPUT_SPECS
 
@@ -187,6 +189,7 @@ class MapperNode(WorkerNode):
         self._incomplete_since: float | None = None  # monotonic time of the oldest unmatched arrival
         self._newest_stamp = -math.inf
         self._last_no_sync = -math.inf
+        self._last_rejection = ""  # why the newest invalid keyframe was dropped
 
         # Hand-off (guarded by _cond).
         self._pending: deque[_Input] = deque()
@@ -203,6 +206,8 @@ class MapperNode(WorkerNode):
 
         # Publishing thread.
         self._seen: tuple = (None, None, -1)  # id, generation and version of the map last seen
+        self.map_keyframes = 0  # in the map last seen
+        self._mesh_stamp_ns: int | None = None  # newest keyframe in the mesh last published (node clock)
         self._stamp = Time()  # newest keyframe's stamp (of the current map)
         self._published = {"mesh": -1, "cloud": -1}  # map version last published
         self._last_publish = {"mesh": -math.inf, "cloud": -math.inf}
@@ -230,10 +235,9 @@ class MapperNode(WorkerNode):
                                                  lambda m: self._on_message("pose", m), qos),
             }
             self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
-            steady = Clock(clock_type=ClockType.STEADY_TIME)
-            self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=steady)
-            if p["stats_period_s"] > 0:
-                self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
+            self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # The shared map's building is reported by the tracker's stats line.
+        self._start_reports(0.0 if shared else p["stats_period_s"], p["diagnostics_period_s"])
         self._mesh_pub = self.create_publisher(MarkerArray, "mesh", LATCHED_QOS)
         self._cloud_pub = self.create_publisher(PointCloud2, "cloud", LATCHED_QOS)
         self._map_to_odom_pub = self.create_publisher(TransformStamped, "map_to_odom", LATCHED_QOS)
@@ -256,6 +260,7 @@ class MapperNode(WorkerNode):
     # ------------------------------------------------------------------ warnings
     def _reject(self, kind: str, text: str) -> None:
         self.counters["invalid"] += 1
+        self._last_rejection = text
         self._warn(kind, text + "; keyframe dropped")
 
     # ------------------------------------------------------------------ callbacks (executor thread)
@@ -293,13 +298,15 @@ class MapperNode(WorkerNode):
         if since is None or now - since < limit or now - self._last_no_sync < limit:
             return
         self._last_no_sync = now
+        self._warn("no_sync", self._incomplete_text(now - since), period=max(limit, WARNING_PERIOD_S))
+
+    def _incomplete_text(self, seconds: float) -> str:
+        """(executor thread) Which keyframe topics the newest keyframe has waited for, ``seconds`` long."""
         waiting = [self.topics[t] for t in self._sync.waiting_for(self._newest_stamp, max_age=SYNC_SLOP_S)]
         if waiting:
-            text = (f"keyframe at t={self._newest_stamp:.6f} incomplete for {now - since:.1f} s: missing "
+            return (f"keyframe at t={self._newest_stamp:.6f} incomplete for {seconds:.1f} s: missing "
                     f"{', '.join(waiting)} with the same stamp")
-        else:
-            text = f"keyframe messages arrive but no four share a stamp for {now - since:.1f} s"
-        self._warn("no_sync", text, period=max(limit, WARNING_PERIOD_S))
+        return f"keyframe messages arrive but no four share a stamp for {seconds:.1f} s"
 
     def _on_reset(self, request, response):
         response.success = True
@@ -329,6 +336,7 @@ class MapperNode(WorkerNode):
             self._mesh_pub.publish(delete_all_markers(self._stamp, frame))
             self._cloud_pub.publish(point_cloud2(np.zeros((0, 3)), np.zeros((0, 3)), self._stamp, frame))
             self.mesh_chunks = 0
+            self._mesh_stamp_ns = None
             self._published = {"mesh": -1, "cloud": -1}
 
     def _view(self) -> MapView | None:
@@ -375,7 +383,7 @@ class MapperNode(WorkerNode):
 
     # ------------------------------------------------------------------ stats (executor thread)
     def _log_stats(self) -> None:
-        period, delta = self._stats_window(Counter(self.counters))
+        period, delta = self._stats_window.advance(self._counts())
         # popleft is atomic: a timing the other threads append meanwhile waits for the next line.
         timings = {kind: [samples.popleft() for _ in range(len(samples))] for kind, samples in self._timings.items()}
         if not delta["synced"] and not delta["keyframes"] and not delta["mesh_published"] + delta["cloud_published"]:
@@ -394,6 +402,46 @@ class MapperNode(WorkerNode):
             f"{delta['dropped_backlog']}; published: mesh {delta['mesh_published']} (extraction "
             f"{seconds('mesh')}), cloud {delta['cloud_published']}"
         )
+
+    def health(self, period: float, delta: Counter) -> Health:
+        """(executor thread) /diagnostics: ERROR after a failure; WARN when keyframes are dropped for
+        the backlog, rejected or incomplete; the map's size and what was published."""
+        shared = self._shared_map is not None
+        keyframes = self.map_keyframes
+        if shared:
+            summary = f"publishing the tracker's map of {keyframes} keyframes"
+        elif keyframes:
+            summary = (f"map of {keyframes} keyframes; {delta['keyframes']} mapped in the last {period:.3g} s "
+                       f"of {delta['synced']} received")
+        else:
+            summary = f"waiting for keyframes on {', '.join(self.topics.values())}"
+        health = Health(summary)
+        self._report_errors(health, period, delta)
+        mesh_age = "-"
+        if self._mesh_stamp_ns is not None:
+            mesh_age = f"{(self.get_clock().now().nanoseconds - self._mesh_stamp_ns) / _NS:.1f}"
+        health.values.update({"keyframes in the map": str(keyframes),
+                              "meshes published": str(self.counters["mesh_published"]),
+                              "clouds published": str(self.counters["cloud_published"]),
+                              "age of the published mesh s": mesh_age, "resets": str(self.counters["resets"])})
+        if shared:
+            return health
+        since = self._incomplete_since
+        if since is not None and time.monotonic() - since >= self.params["sync_warning_s"]:
+            health.problem(WARN, self._incomplete_text(time.monotonic() - since))
+        if delta["dropped_backlog"]:
+            health.problem(WARN, f"behind: {delta['dropped_backlog']} keyframes dropped for the backlog in the last "
+                           f"{period:.3g} s (max_backlog {self.params['max_backlog']})")
+        if delta["invalid"]:
+            health.problem(WARN, f"{delta['invalid']} keyframes rejected in the last {period:.3g} s, the last: "
+                           f"{self._last_rejection}")
+        with self._cond:
+            backlog = len(self._pending)
+        health.values.update({"keyframes mapped": str(self.counters["keyframes"]),
+                              "keyframes received": str(self.counters["synced"]), "backlog": str(backlog),
+                              "keyframes dropped": str(self.counters["dropped_backlog"]),
+                              "bundle adjustments": str(self.counters["adjustments"])})
+        return health
 
     # ------------------------------------------------------------------ mapping thread (standalone)
     def _map_loop(self) -> None:
@@ -528,14 +576,16 @@ class MapperNode(WorkerNode):
                 self._correction = None
                 self._clear_outputs()
             self._seen = (*seen, -1)
+            self.map_keyframes = 0
         if view.version != self._seen[2]:  # new keyframes or bundle adjustment
             self._seen = (*seen, view.version)
             stamp = view.newest_stamp()
             if stamp is None:
                 return
             self._stamp = self._message_stamp(stamp)
+            self.map_keyframes = len(view.keyframe_trajectory()[0])
             if shared:
-                self.counters["keyframes"] = len(view.keyframe_trajectory()[0])
+                self.counters["keyframes"] = self.map_keyframes
             self._publish_correction(view)
         self._publish_due(view)
         self._save_due(view)
@@ -585,6 +635,7 @@ class MapperNode(WorkerNode):
                     self._mesh_pub.publish(serialized_mesh_markers(
                         mesh.vertices, mesh.faces, colors, self._stamp, frame, max_vertices=MAX_MARKER_VERTICES))
                 self.mesh_chunks = chunks
+                self._mesh_stamp_ns = stamp_to_ns(self._stamp)
                 self._published["mesh"] = version
                 self.counters["mesh_published"] += 1
         if self._due("cloud", self._cloud_pub, view):

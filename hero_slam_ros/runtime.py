@@ -1,5 +1,6 @@
-"""What every hero_slam_ros node shares: per-kind throttled warnings, the core's logging
-forwarded to rclpy, and the ``main`` that runs nodes until Ctrl-C."""
+"""What every hero_slam_ros node shares: per-kind throttled warnings, worker threads, the
+periodic stats line's and /diagnostics' windows, the core's logging forwarded to rclpy, and the
+``main`` that runs nodes until Ctrl-C."""
 
 from __future__ import annotations
 
@@ -16,12 +17,23 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
+
+from .diagnostics import (
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    ERROR,
+    Health,
+    diagnostic_array,
+    first_line,
+)
 
 WARNING_PERIOD_S = 5.0  # a repeated warning of one kind is logged at most this often (all are counted)
 
@@ -90,6 +102,21 @@ class WarningsMixin:
         return self._warning_log.last_warning
 
 
+class CounterWindow:
+    """How much a node's counters grew since the previous look: one per periodic report."""
+
+    def __init__(self):
+        self._last: tuple[float, Counter] = (time.monotonic(), Counter())
+
+    def advance(self, counts: Counter) -> tuple[float, Counter]:
+        """Seconds since the previous call and the growth of ``counts`` (the counters as of now);
+        the next call is measured from here."""
+        now = time.monotonic()
+        since, before = self._last
+        self._last = (now, counts)
+        return now - since, counts - before
+
+
 class WorkerNode(WarningsMixin, Node):
     """A node whose heavy work runs on worker threads.
 
@@ -100,7 +127,7 @@ class WorkerNode(WarningsMixin, Node):
     """
 
     node_name = "node"
-    worker_role = "worker"  # in the message when the thread does not stop
+    worker_role = "worker"  # in the message when the thread does not stop; the diagnostic task's name
     worker_join_s = 30.0
 
     def __init__(self, **kwargs):
@@ -111,7 +138,8 @@ class WorkerNode(WarningsMixin, Node):
         self._cond = threading.Condition()
         self._stop = False
         self._warning_log = WarningLog(self.get_logger())
-        self._stats_last: tuple[float, Counter] = (time.monotonic(), Counter())  # see _stats_window
+        self._stats_window = CounterWindow()  # the stats line's
+        self._health_window = CounterWindow()  # /diagnostics'
         try:
             self._setup()
         except BaseException:
@@ -130,13 +158,40 @@ class WorkerNode(WarningsMixin, Node):
         self._workers.append(worker)
         worker.start()
 
-    def _stats_window(self, counts: Counter) -> tuple[float, Counter]:
-        """Seconds since the previous stats line and how much ``counts`` (the counters as of now)
-        grew since then; the next line is measured from here."""
-        now = time.monotonic()
-        since, before = self._stats_last
-        self._stats_last = (now, counts)
-        return now - since, counts - before
+    def _counts(self) -> Counter:
+        """The counters as of now, for the stats line's and the diagnostics' windows."""
+        return Counter(self.counters)
+
+    def _start_reports(self, stats_period_s: float, diagnostics_period_s: float) -> None:
+        """The stats line (``_log_stats``) and /diagnostics (``health``) on timers of the steady
+        clock (they keep running while a bag's simulated time stands still); 0 = none."""
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        if stats_period_s > 0:
+            self.create_timer(stats_period_s, self._log_stats, clock=steady)
+        if diagnostics_period_s > 0:
+            self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+            self.create_timer(diagnostics_period_s, lambda: self._guarded("diagnostics", self._publish_health),
+                              clock=steady)
+
+    def _log_stats(self) -> None:
+        raise NotImplementedError
+
+    def health(self, period: float, delta: Counter) -> Health:
+        """The node's state over the last ``period`` s, in which the counters grew by ``delta``."""
+        raise NotImplementedError
+
+    def _publish_health(self) -> None:
+        health = self.health(*self._health_window.advance(self._counts()))
+        self._diagnostics_pub.publish(diagnostic_array(
+            self.get_clock().now().to_msg(), [health.status(f"{self.get_name()}: {self.worker_role}")]))
+
+    def _report_errors(self, health: Health, period: float, delta: Counter) -> None:
+        """A worker step that failed in the period (a bug: its traceback is in the log) is an ERROR."""
+        if delta["errors"]:
+            health.problem(ERROR, f"{delta['errors']} errors in the last {period:.3g} s, the last: "
+                           f"{first_line(self.last_warnings.get('error', ''))}")
+        health.values.update({"errors": str(self.counters["errors"]), "warnings": str(sum(self.warnings.values())),
+                              "last warning": first_line(self.last_warning)})
 
     def _guarded(self, stage: str, step) -> bool:
         """Run one step of a worker loop; False when the worker should end. An exception is a bug,

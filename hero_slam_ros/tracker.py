@@ -69,6 +69,7 @@ from .conversions import (
     stamp_to_seconds,
     transform_from_pose,
 )
+from .diagnostics import DIAGNOSTICS_SPEC, ERROR, WARN, Health, first_line
 from .parameters import (
     QOS_CHOICES,
     NodeParameters,
@@ -165,6 +166,7 @@ _TRACKER_SPECS: list[Spec] = [
          read_only=False, minimum=0.01, maximum=3600.0),
     Spec("stats_period_s", 5.0, "log the tracked rate, drops and latency this often (s); 0 = never",
          minimum=0.0, maximum=3600.0),
+    DIAGNOSTICS_SPEC,
     Spec("on_time_jump", "reset", "colour stamps going backwards (a restarted bag): reset = start a new "
          "trajectory, skip = ignore frames until the stamps pass the last one", read_only=False,
          choices=("reset", "skip")),
@@ -255,6 +257,7 @@ class TrackerNode(WorkerNode):
         self._last_color_ns: int | None = None
         self._last_set_time = time.monotonic()
         self._last_no_sync = -math.inf  # when the watchdog last warned
+        self._last_rejection = ""  # why the newest invalid frame was dropped
         self._paused = False
 
         # Hand-off to the worker.
@@ -310,11 +313,9 @@ class TrackerNode(WorkerNode):
         self.create_service(Trigger, "~/pause", self._on_pause)
         self.create_service(Trigger, "~/resume", self._on_resume)
 
-        # Steady clock: the watchdog and the statistics keep running while a bag is paused.
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=steady)
-        if p["stats_period_s"] > 0:
-            self.create_timer(p["stats_period_s"], self._log_stats, clock=steady)
+        # Steady clock: the watchdog and the reports keep running while a bag is paused.
+        self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._start_reports(p["stats_period_s"], p["diagnostics_period_s"])
 
         warm_up_torch(self.cfg)
         self._start_worker(self._prepare_loop, "hero-slam-prepare")
@@ -331,6 +332,7 @@ class TrackerNode(WorkerNode):
     # ------------------------------------------------------------------ warnings
     def _reject(self, kind: str, text: str) -> None:
         self.counters["invalid"] += 1
+        self._last_rejection = text
         self._warn(kind, text + "; frame dropped")
 
     # ------------------------------------------------------------------ callbacks (executor thread)
@@ -465,8 +467,12 @@ class TrackerNode(WorkerNode):
         if idle < limit or now_steady - self._last_no_sync < limit:
             return
         self._last_no_sync = now_steady
+        self._warn("no_sync", self._no_sync_text(idle), period=max(limit, WARNING_PERIOD_S))
+
+    def _no_sync_text(self, idle: float) -> str:
+        """(executor thread) What keeps frames from being synchronised, ``idle`` s after the last one."""
         now = self.get_clock().now().nanoseconds / _NS  # the stamps' clock (simulated with a bag)
-        waiting = [self.topics[t] for t in self._sync.waiting_for(now, max_age=limit)]
+        waiting = [self.topics[t] for t in self._sync.waiting_for(now, max_age=self.params["sync_warning_s"])]
         dropped = self._sync_dropped + sum(self._sync.dropped.values())
         if waiting:
             text = f"no synchronised frame for {idle:.1f} s: waiting for {', '.join(waiting)}"
@@ -475,7 +481,7 @@ class TrackerNode(WorkerNode):
                     f"stamps lie within slop = {self.params['slop']} s of each other")
         if dropped:
             text += f" (the synchroniser has dropped {dropped} unmatched messages so far)"
-        self._warn("no_sync", text, period=max(limit, WARNING_PERIOD_S))
+        return text
 
     def latency_ms(self) -> dict[str, float]:
         """Median latencies of the last 128 frames (NaN before the first): ``stamp_to_odometry``
@@ -485,10 +491,13 @@ class TrackerNode(WorkerNode):
         return {"stamp_to_odometry": float(np.median(self._stamp_age_ms)) if self._stamp_age_ms else math.nan,
                 "sync_to_publish": float(np.median(self._latency_ms)) if self._latency_ms else math.nan}
 
-    def _log_stats(self) -> None:
+    def _counts(self) -> Counter:
         counts = Counter(self.counters)
         counts["dropped_sync"] = self._sync_dropped + sum(self._sync.dropped.values())
-        period, delta = self._stats_window(counts)
+        return counts
+
+    def _log_stats(self) -> None:
+        period, delta = self._stats_window.advance(self._counts())
         if not delta["color"] and not delta["processed"]:
             return  # nothing arrived: the watchdog says what is missing
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
@@ -506,6 +515,52 @@ class TrackerNode(WorkerNode):
             f"stamp-to-odometry {latency['stamp_to_odometry']} ms, sync-to-publish {latency['sync_to_publish']} ms"
             f"{handoff}"
         )
+
+    def health(self, period: float, delta: Counter) -> Health:
+        """(executor thread) /diagnostics: ERROR while lost or after a failure, WARN while paused,
+        without input, weak, rejecting frames or dropping most of them; the rates and latency."""
+        result = self.last_result
+        state = result.state if result is not None else "none"
+        rate, received = delta["processed"] / period, delta["color"] / period
+        if delta["processed"]:
+            summary = f"tracking {rate:.1f} frames/s ({state})"
+        elif result is not None:
+            summary = f"no frame tracked in the last {period:.3g} s (the last: {state})"
+        else:
+            summary = "waiting for the first frame"
+        health = Health(summary)
+        self._report_errors(health, period, delta)
+        if state == "lost":
+            health.problem(ERROR, first_line(self.last_warnings.get("lost", "tracking lost")))
+        elif delta["state_lost"]:
+            health.problem(WARN, f"{delta['state_lost']} frames lost in the last {period:.3g} s, tracking again")
+        if state == "weak":
+            health.problem(WARN, "tracking weak: few verified matches or a high residual")
+        if state == "skipped":
+            health.problem(WARN, first_line(self.last_warnings.get("skipped", "frame skipped")))
+        if self._paused:
+            health.problem(WARN, "paused: frames are dropped until ~/resume")
+        idle = time.monotonic() - self._last_set_time
+        if idle >= self.params["sync_warning_s"]:
+            health.problem(WARN, self._no_sync_text(idle))
+        if delta["invalid"]:
+            health.problem(WARN, f"{delta['invalid']} frames rejected in the last {period:.3g} s, the last: "
+                           f"{self._last_rejection}")
+        if delta["dropped_busy"] > delta["processed"]:  # slower than half the input rate
+            health.problem(WARN, f"tracking {rate:.1f} of {received:.1f} frames/s received: the others are "
+                           "dropped while busy")
+        latency = self.latency_ms()
+        dropped = sum(delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time", "reset"))
+        health.values.update({
+            "profile": self.cfg.tracking.profile, "state": state,
+            "frames tracked per s": f"{rate:.1f}", "frames received per s": f"{received:.1f}",
+            "frames dropped in the period": str(dropped),
+            "median track ms": f"{np.median(self._track_ms):.1f}" if self._track_ms else "-",
+            **{f"{name.replace('_', ' ')} ms": "-" if math.isnan(ms) else f"{ms:.1f}" for name, ms in latency.items()},
+            "frames tracked": str(self.counters["processed"]), "frames lost": str(self.counters["state_lost"]),
+            "keyframes": str(self.counters["keyframes"]), "resets": str(self.counters["resets"]),
+        })
+        return health
 
     # ------------------------------------------------------------------ worker threads
     # Two stages, so that the next frame's decoding and keypoints overlap this frame's tracking:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import rclpy
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
@@ -66,6 +67,43 @@ class NodeGraph:
             each.destroy_node()
         self.feeder.destroy_node()
         self.executor.shutdown()
+
+
+class DiagnosticsRecorder:
+    """The statuses named ``name`` (``"<node>: <task>"``) that a graph's feeder receives on /diagnostics."""
+
+    def __init__(self, graph: NodeGraph, name: str):
+        self.graph = graph
+        self.statuses: list[DiagnosticStatus] = []
+        self._next = 0  # the first status the next wait_for looks at
+        graph.feeder.create_subscription(
+            DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(s for s in m.status if s.name == name), 10)
+
+    def wait_for(self, condition, what: str) -> DiagnosticStatus:
+        """The first status, after the one the previous call returned, for which ``condition`` holds."""
+        def found():
+            for i in range(self._next, len(self.statuses)):
+                if condition(self.statuses[i]):
+                    self._next = i + 1
+                    return True
+            return False
+
+        self.graph.spin_until(found, f"a diagnostic status: {what} (last: {self.describe()})")
+        return self.statuses[self._next - 1]
+
+    def describe(self) -> str:
+        if not self.statuses:
+            return "none"
+        status = self.statuses[-1]
+        return f"level {level(status)}, {status.message!r}"
+
+
+def level(status: DiagnosticStatus) -> int:
+    return ord(status.level)
+
+
+def values(status: DiagnosticStatus) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
 
 
 def check_params_file(path: Path, node_name: str, specs) -> None:

@@ -25,11 +25,14 @@ from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rosgraph import (
+    DiagnosticsRecorder,
     NodeGraph,
     check_params_file,
     interrupt_when_ready,
+    level,
     start_ns,
     stats_lines,
+    values,
 )
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -142,9 +145,11 @@ def odometry_pose(msg: Odometry) -> np.ndarray:
 def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_path):
     save_dir = tmp_path / "map"
     trajectory = tmp_path / "trajectory.txt"
-    graph = graphs(tracker={"trajectory_path": str(trajectory)},
-                   mapper={"save_dir": str(save_dir), "save_period_s": 0.001})  # saved after every change
+    graph = graphs(tracker={"trajectory_path": str(trajectory), "diagnostics_period_s": 0.2},
+                   mapper={"save_dir": str(save_dir), "save_period_s": 0.001,  # saved after every change
+                           "diagnostics_period_s": 0.2})
     tracker, mapper = graph.slam.tracker, graph.slam.mapper
+    diagnostics = {name: DiagnosticsRecorder(graph, name) for name in ("tracker: tracking", "mapper: mapping")}
     assert tracker.cfg.tracking.profile == "hybrid" and tracker.cfg.mapping.background
     assert not any(topic.startswith("/keyframe") for topic, _ in tracker.get_publisher_names_and_types_by_node(
         "tracker", "/"))  # keyframes stay in the process
@@ -178,6 +183,14 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
                      and got["mesh"][-1].markers and got["mesh"][-1].markers[-1].action == Marker.ADD,
                      "the mesh and cloud of three keyframes")
     assert mapper.counters["keyframes"] == 3
+    # Both nodes of the process report on /diagnostics, the mapper on the tracker's map.
+    status = diagnostics["mapper: mapping"].wait_for(lambda s: values(s)["keyframes in the map"] == "3", "the map")
+    assert (level(status), status.message) == (0, "publishing the tracker's map of 3 keyframes"), status.message
+    assert int(values(status)["meshes published"]) >= 1 and values(status)["age of the published mesh s"] != "-"
+    status = diagnostics["tracker: tracking"].wait_for(lambda s: values(s)["frames tracked"] == str(N_FRAMES + 1),
+                                                       "every frame tracked")
+    assert values(status)["state"] == "ok" and values(status)["profile"] == "hybrid" and values(status)["keyframes"] == "3"
+    assert level(status) == 0 or status.message.startswith("no synchronised frame"), status.message  # input ended
     truth_mesh = trimesh.load(room.mesh_path, process=False)
     truth_mesh.apply_transform(first)  # the tracker's odom frame is frame 0's camera
     surface = cKDTree(trimesh.sample.sample_surface(truth_mesh, 200_000, seed=0)[0])

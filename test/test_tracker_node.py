@@ -27,11 +27,14 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rosgraph import (
+    DiagnosticsRecorder,
     NodeGraph,
     check_params_file,
     interrupt_when_ready,
+    level,
     start_ns,
     stats_lines,
+    values,
 )
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -536,6 +539,65 @@ def test_bad_input_warns_and_the_next_good_frame_is_processed(graphs, room):
     warned("time_forward", lambda: graph.publish(next(frames), stamp(20 * 10**9)), "jumped 20.0")
     assert counters["resets"] == resets + 2 and counters["state_init"] == initialised + 4
     assert counters["errors"] == 0 and node.warnings["error"] == 0
+
+
+def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
+    """/diagnostics: OK while tracking, WARN while paused, rejecting frames or waiting for a topic,
+    ERROR while lost; back to OK with the next good frame. Frames as in the bad-input test."""
+    graph = graphs(diagnostics_period_s=0.1, sync_warning_s=60.0)
+    diag = DiagnosticsRecorder(graph, "tracker: tracking")
+    graph.wait_matched()
+    node = graph.tracker
+    frames = itertools.cycle(room[:2])
+    first = diag.wait_for(lambda s: True, "the first")
+    assert (level(first), first.message) == (0, "waiting for the first frame")
+    assert values(first)["profile"] == "feature_metric" and values(first)["frames tracked"] == "0"
+
+    def track(n=1, **publish):
+        before = node.counters["processed"]
+        for _ in range(n):
+            graph.publish(next(frames) if "color" not in publish else room[0], time.time_ns(), **publish)
+        graph.spin_until(lambda: node.counters["processed"] == before + n, "frames tracked")
+        return before + n
+
+    tracked = track(4)
+    status = diag.wait_for(lambda s: values(s)["frames tracked"] == str(tracked), "4 frames tracked")
+    assert level(status) == 0 and "(ok)" in status.message and values(status)["state"] == "ok", status
+    assert float(values(status)["stamp to odometry ms"]) > 0 and values(status)["keyframes"] == "1"
+
+    assert graph.call("pause").success
+    status = diag.wait_for(lambda s: "paused" in s.message, "paused")
+    assert level(status) == 1 and status.message == "paused: frames are dropped until ~/resume"
+    assert graph.call("resume").success
+    status = diag.wait_for(lambda s: "paused" not in s.message, "resumed")
+    assert level(status) == 0
+
+    bad = conv.rgb_image(room[0].color, conv.ns_to_stamp(0), "camera_color_optical_frame")
+    bad.encoding = "yuv422"
+    graph.publish(room[0], time.time_ns(), color=bad)
+    status = diag.wait_for(lambda s: "rejected" in s.message, "a rejected frame")
+    assert level(status) == 1 and "1 frames rejected" in status.message and "'yuv422'" in status.message, status
+
+    noise = conv.rgb_image(np.random.default_rng(0).random(room[0].color.shape), conv.ns_to_stamp(0), "c")
+    track(color=noise)
+    status = diag.wait_for(lambda s: values(s)["state"] == "lost", "tracking lost")
+    assert level(status) == 2 and status.message.startswith("tracking lost at t="), status
+    tracked = track()
+    status = diag.wait_for(lambda s: values(s)["frames tracked"] == str(tracked), "a good frame after the lost one")
+    assert values(status)["state"] == "ok" and level(status) < 2 and values(status)["frames lost"] == "1", status
+    assert level(diag.wait_for(lambda s: True, "a status after the next period")) == 0
+
+    # Depth stops: the status names the silent topic (sync_warning_s can be set at run time).
+    assert node.set_parameters([Parameter("sync_warning_s", value=0.3)])[0].successful
+    end = time.monotonic() + 10
+    while "/depth/image" not in diag.statuses[-1].message:
+        assert time.monotonic() < end, diag.describe()
+        graph.publish(room[0], time.time_ns(), send_depth=False)
+        graph.spin_for(0.05)
+    status = diag.statuses[-1]
+    assert level(status) == 1 and "waiting for /depth/image" in status.message, status
+    assert "/color/image" not in status.message
+    assert node.counters["errors"] == 0
 
 
 # ----------------------------------------------------------------------------- parameters
