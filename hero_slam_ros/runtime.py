@@ -288,8 +288,12 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
 
     Ctrl-C raises KeyboardInterrupt with the context still valid, so shutting down (joining
     workers, writing outputs, logging to /rosout) happens on a live context; SIGTERM (launch's
-    escalation) keeps rclpy's handler, which shuts the context down first.
+    escalation) keeps rclpy's handler, which shuts the context down first. Ctrl-C is honoured
+    even when the process was started with SIGINT ignored, as rclpy's own handler would: a shell
+    script's background job (no job control) inherits it ignored, and such a node then ignored
+    the SIGINT of Ctrl-C, of launch or of a benchmark, and never wrote its outputs.
     """
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     use_large_image_transport()
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import signal
 import subprocess
 import sys
 import threading
@@ -702,3 +703,14 @@ def test_module_entry_point_exits_cleanly(tmp_path):
     assert "parameter 'profile': 'fast' is not one of" in bad.stdout and "Traceback" not in bad.stdout
     assert good.returncode == 0, out
     assert "Traceback" not in out and "no tracked frames" in out
+
+
+def test_ctrl_c_stops_a_node_started_with_sigint_ignored(tmp_path):
+    """A shell script's background job inherits SIGINT ignored; the node still stops on it and
+    writes its outputs (it ran on until killed before)."""
+    process = subprocess.Popen([sys.executable, "-m", "hero_slam_ros.tracker", "--ros-args", "-p", "device:=cpu",
+                                "-p", f"trajectory_path:={tmp_path / 't.txt'}"], cwd=ROOT, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    _, out = interrupt_when_ready(process, "profile feature_metric on cpu", limit_s=60)
+    assert process.returncode == 0 and "no tracked frames" in out, out
