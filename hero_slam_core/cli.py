@@ -127,6 +127,13 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--reliable", action="store_true",
                       help="publish every topic reliable (recorded camera topics are best effort)")
 
+    status = sub.add_parser("status", help="the running nodes' health on /diagnostics (needs hero_slam_ros)")
+    status.add_argument("--once", action="store_true",
+                        help="print every node's newest status after --wait seconds and exit with the worst level "
+                             "(0 OK, 1 WARN, 2 ERROR, 3 nothing received)")
+    status.add_argument("--wait", type=float, default=3.0, metavar="S", help="how long --once listens once a node is found (s)")
+    status.add_argument("--values", action="store_true", help="also the figures of each status")
+
     info = sub.add_parser("info", help="summary of a rosbag2: files, duration, topics, QoS (as ros2 bag info)")
     info.add_argument("bag", type=Path)
 
@@ -192,6 +199,16 @@ def _replay(args: argparse.Namespace) -> int:
     return replay_main(["hero-slam-replay", "--ros-args", *[a for k, v in params.items() for a in ("-p", f"{k}:={v}")]])
 
 
+def _status(args: argparse.Namespace) -> int:
+    try:
+        from hero_slam_ros.status import run_status
+    except ImportError as exc:
+        raise UserError(f"status needs the ROS 2 side (hero_slam_ros, rclpy): {exc}") from None
+    if args.wait <= 0:
+        raise UserError(f"--wait must be positive, got {args.wait:g}")
+    return run_status(args.once, args.wait, args.values)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -209,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             return _convert(args)
         if args.command == "replay":
             return _replay(args)
+        if args.command == "status":
+            return _status(args)
         if args.command == "info":
             from .bags.info import bag_info
 

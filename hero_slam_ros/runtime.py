@@ -182,6 +182,8 @@ class WorkerNode(WarningsMixin, Node):
 
     def _publish_health(self) -> None:
         health = self.health(*self._health_window.advance(self._counts()))
+        health.values.update({"errors": str(self.counters["errors"]), "warnings": str(sum(self.warnings.values())),
+                              "last warning": first_line(self.last_warning)})
         self._diagnostics_pub.publish(diagnostic_array(
             self.get_clock().now().to_msg(), [health.status(f"{self.get_name()}: {self.worker_role}")]))
 
@@ -190,8 +192,6 @@ class WorkerNode(WarningsMixin, Node):
         if delta["errors"]:
             health.problem(ERROR, f"{delta['errors']} errors in the last {period:.3g} s, the last: "
                            f"{first_line(self.last_warnings.get('error', ''))}")
-        health.values.update({"errors": str(self.counters["errors"]), "warnings": str(sum(self.warnings.values())),
-                              "last warning": first_line(self.last_warning)})
 
     def _guarded(self, stage: str, step) -> bool:
         """Run one step of a worker loop; False when the worker should end. An exception is a bug,

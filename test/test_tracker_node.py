@@ -601,6 +601,29 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
     assert node.counters["errors"] == 0
 
 
+def test_hero_slam_status_prints_the_statuses_and_exits_with_the_worst_level(graphs):
+    """``hero-slam status --once``: nothing running -> 3; a waiting tracker -> OK (0); paused -> WARN (1)."""
+    command = [sys.executable, "-m", "hero_slam_core.cli", "status", "--once"]
+    nothing = subprocess.run([*command, "--wait", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert nothing.returncode == 3 and "no status on /diagnostics within 0.5 s" in nothing.stdout, nothing.stdout
+    graph = graphs(diagnostics_period_s=0.2, sync_warning_s=60.0)
+
+    def status(*extra):
+        process = subprocess.Popen([*command, "--wait", "3", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True)
+        graph.spin_until(lambda: process.poll() is not None, "hero-slam status", timeout=60)
+        return process.returncode, process.stdout.read()
+
+    code, out = status("--values")
+    assert code == 0 and "tracker: tracking  OK  waiting for the first frame" in out, out
+    assert "    profile: feature_metric" in out and "    frames tracked: 0" in out
+    assert graph.call("pause").success
+    code, out = status()
+    assert code == 1 and "tracker: tracking  WARN  paused: frames are dropped until ~/resume" in out, out
+    assert "profile:" not in out
+    assert subprocess.run([*command, "--wait", "0"], cwd=ROOT, capture_output=True, text=True).returncode == 2
+
+
 # ----------------------------------------------------------------------------- parameters
 
 
