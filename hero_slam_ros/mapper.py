@@ -409,7 +409,8 @@ class MapperNode(WorkerNode):
         shared = self._shared_map is not None
         keyframes = self.map_keyframes
         if shared:
-            summary = f"publishing the tracker's map of {keyframes} keyframes"
+            summary = (f"publishing the tracker's map of {keyframes} keyframes" if keyframes else
+                       "waiting for the tracker's first keyframe")
         elif keyframes:
             summary = (f"map of {keyframes} keyframes; {delta['keyframes']} mapped in the last {period:.3g} s "
                        f"of {delta['synced']} received")
