@@ -1,6 +1,6 @@
 """Offline run of a dataset sequence through :class:`Slam`, and the files a run leaves behind.
 
-Outputs are written atomically at the end, and also when the run is interrupted (Ctrl-C),
+Outputs are written atomically at the end, and also when the run is interrupted (Ctrl-C, SIGTERM),
 so a user never loses the trajectory computed so far; while it runs, the poses are appended to
 ``trajectory.txt`` every few seconds, so even a killed run (the OOM killer, a lost SSH session
 without nohup) leaves its trajectory up to then.
@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
+import threading
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -60,6 +64,26 @@ def _ate_cm(sequence: RGBDSequence, stamps: np.ndarray, poses: np.ndarray) -> fl
         return None
 
 
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (``timeout``, a job scheduler's time limit, ``docker stop``, plain ``kill``) ends the
+    run as Ctrl-C does, so the outputs computed so far are written; the handler is restored after
+    the frames (a second signal while writing ends the process). Only the main thread may set
+    handlers: elsewhere (a library user's thread) they stay as they are."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_sequence(
     sequence: RGBDSequence, cfg: SlamConfig, out_dir: Path, bounds: np.ndarray | None = None, progress: bool = True
 ) -> RunSummary:
@@ -73,38 +97,39 @@ def run_sequence(
     journal, journal_due = TumTrajectoryJournal(out_dir / "trajectory.txt"), time.monotonic() + _JOURNAL_PERIOD_S
     bar = tqdm(total=len(sequence), unit="frame", disable=not progress, dynamic_ncols=True)
     try:
-        for i in range(len(sequence)):
-            try:
-                frame = sequence[i]
-            except DatasetError as exc:
-                if not states:  # not one frame read yet: the folder itself is what is wrong
-                    raise
-                # One unreadable image (a truncated file) costs its frame, not the run so far.
-                log.warning("frame %d skipped: %s", i, exc)
-                states["skipped"] += 1
-                bar.update(1)
-                continue
-            result = slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
-            states[result.state] += 1
-            if (i + 1) % _RUNNING_ATE_EVERY == 0:
-                running_ate = _ate_cm(sequence, *slam.trajectory())
-            postfix = {"fps": f"{(i + 1) / (time.perf_counter() - start):.2f}", "state": result.state}
-            if running_ate is not None:
-                postfix["ATE"] = f"{running_ate:.2f}cm"
-            bar.set_postfix(postfix, refresh=False)
-            bar.update(1)
-            if time.monotonic() >= journal_due:
-                journal_due = time.monotonic() + _JOURNAL_PERIOD_S
+        with _terminate_as_interrupt():
+            for i in range(len(sequence)):
                 try:
-                    journal.append(*slam.trajectory(start=journal.rows))
-                except (OSError, UserError) as exc:
-                    log.warning("cannot append to %s (%s): the trajectory is written at the end only",
-                                journal.path, exc)
-                    journal_due = math.inf
-        slam.finish()
+                    frame = sequence[i]
+                except DatasetError as exc:
+                    if not states:  # not one frame read yet: the folder itself is what is wrong
+                        raise
+                    # One unreadable image (a truncated file) costs its frame, not the run so far.
+                    log.warning("frame %d skipped: %s", i, exc)
+                    states["skipped"] += 1
+                    bar.update(1)
+                    continue
+                result = slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
+                states[result.state] += 1
+                if (i + 1) % _RUNNING_ATE_EVERY == 0:
+                    running_ate = _ate_cm(sequence, *slam.trajectory())
+                postfix = {"fps": f"{(i + 1) / (time.perf_counter() - start):.2f}", "state": result.state}
+                if running_ate is not None:
+                    postfix["ATE"] = f"{running_ate:.2f}cm"
+                bar.set_postfix(postfix, refresh=False)
+                bar.update(1)
+                if time.monotonic() >= journal_due:
+                    journal_due = time.monotonic() + _JOURNAL_PERIOD_S
+                    try:
+                        journal.append(*slam.trajectory(start=journal.rows))
+                    except (OSError, UserError) as exc:
+                        log.warning("cannot append to %s (%s): the trajectory is written at the end only",
+                                    journal.path, exc)
+                        journal_due = math.inf
+            slam.finish()
     except KeyboardInterrupt:
         interrupted = True
-        log.warning("interrupted: writing the outputs computed so far to %s", out_dir)
+        log.warning("interrupted (Ctrl-C or SIGTERM): writing the outputs computed so far to %s", out_dir)
     finally:
         bar.close()
         journal.close()  # write_outputs replaces it with the whole, bundle-adjusted trajectory

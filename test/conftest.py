@@ -1,18 +1,8 @@
 """Fixtures shared by the ROS node tests (see rosgraph.py)."""
 
 import random
-import signal
 
 import pytest
-
-
-def pytest_configure(config):
-    """The node tests stop the executables they start with Ctrl-C (SIGINT). A launcher that
-    ignores SIGINT (a non-interactive shell's background job) hands that on to every child, and
-    the nodes would ignore it too and run on: install Python's default handler instead, which
-    each child resets to the default action when it starts."""
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,7 @@
 """The hero-slam command line: exact output forms and user errors without tracebacks."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -112,6 +113,30 @@ def test_an_unreadable_frame_mid_run_is_skipped_with_a_warning(tmp_path):
     assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == 7
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["states"]["skipped"] == 1 and metrics["frames_seen"] == 8
+
+
+def test_sigterm_mid_run_writes_the_outputs_computed_so_far(tmp_path):
+    """``timeout``, a scheduler's limit or ``docker stop`` send SIGTERM: the run ends as on Ctrl-C
+    (outputs written, exit 130) instead of dying with only the appended trajectory."""
+    from hero_slam_core.datasets.synthetic import generate_sequence
+
+    room = generate_sequence(tmp_path / "room", n_frames=300, width=160, height=120, seed=0, noise=False)
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "hero_slam_core.cli", "run", "--dataset", "synthetic", str(room),
+                                "--profile", "feature_metric", "--out", str(out)], cwd=REPO, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen = ""
+    while not re.search(r"\b([1-9]\d)/300\b", seen):  # tqdm's count: ten frames or more
+        chunk = process.stderr.read(1)
+        assert chunk, f"the run ended before it was terminated: {seen}"
+        seen += chunk
+    process.terminate()
+    _, rest = process.communicate(timeout=120)
+    assert process.returncode == 130, seen + rest
+    assert "interrupted (Ctrl-C or SIGTERM): writing the outputs computed so far" in rest
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and 10 <= metrics["frames"] < 300
+    assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == metrics["frames"]
 
 
 def test_cuda_request_without_cuda_is_a_clear_error(tmp_path):
