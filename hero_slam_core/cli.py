@@ -20,6 +20,7 @@ from .config import (
 )
 from .datasets import KINDS, open_dataset
 from .errors import UserError
+from .interrupts import terminate_as_interrupt
 
 log = logging.getLogger("hero_slam")
 
@@ -223,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args, args.dataset, args.path, out, start=args.start, end=args.end,
                         interval=args.interval, camera=args.camera, bag_topics=args.bag_topics)
         if args.command == "convert":
-            return _convert(args)
+            with terminate_as_interrupt():
+                return _convert(args)
         if args.command == "replay":
             return _replay(args)
         if args.command == "status":
@@ -238,12 +240,16 @@ def main(argv: list[str] | None = None) -> int:
 
             out = args.out or Path("hero_slam_demo")
             cfg = _config(args, "synthetic")  # before seconds of generation: a config mistake shows first
-            data = ensure_sequence(out / "sequence", n_frames=args.frames)
+            with terminate_as_interrupt():
+                data = ensure_sequence(out / "sequence", n_frames=args.frames)
             log.info("demo sequence: %s", data)
             return _run(args, "synthetic", data, out / "result", cfg=cfg)
     except UserError as exc:
         print(f"hero-slam: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a conversion or the demo's generation: what was half-written is removed
+        print(f"hero-slam: {args.command} interrupted: nothing written", file=sys.stderr)
+        return 130
     return 1
 
 

@@ -10,14 +10,10 @@ from __future__ import annotations
 
 import logging
 import math
-import signal
-import threading
 import time
 from collections import Counter
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -26,6 +22,7 @@ from .config import SlamConfig, to_dict
 from .datasets.base import RGBDSequence
 from .errors import DatasetError, UserError
 from .evaluation import ate, plot_trajectories, rpe
+from .interrupts import terminate_as_interrupt
 from .io import (
     TumTrajectoryJournal,
     make_folder,
@@ -64,26 +61,6 @@ def _ate_cm(sequence: RGBDSequence, stamps: np.ndarray, poses: np.ndarray) -> fl
         return None
 
 
-@contextmanager
-def _terminate_as_interrupt() -> Iterator[None]:
-    """SIGTERM (``timeout``, a job scheduler's time limit, ``docker stop``, plain ``kill``) ends the
-    run as Ctrl-C does, so the outputs computed so far are written; the handler is restored after
-    the frames (a second signal while writing ends the process). Only the main thread may set
-    handlers: elsewhere (a library user's thread) they stay as they are."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def run_sequence(
     sequence: RGBDSequence, cfg: SlamConfig, out_dir: Path, bounds: np.ndarray | None = None, progress: bool = True
 ) -> RunSummary:
@@ -97,7 +74,7 @@ def run_sequence(
     journal, journal_due = TumTrajectoryJournal(out_dir / "trajectory.txt"), time.monotonic() + _JOURNAL_PERIOD_S
     bar = tqdm(total=len(sequence), unit="frame", disable=not progress, dynamic_ncols=True)
     try:
-        with _terminate_as_interrupt():
+        with terminate_as_interrupt():
             for i in range(len(sequence)):
                 try:
                     frame = sequence[i]

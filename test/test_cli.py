@@ -139,6 +139,27 @@ def test_sigterm_mid_run_writes_the_outputs_computed_so_far(tmp_path):
     assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == metrics["frames"]
 
 
+def test_sigterm_mid_conversion_leaves_nothing_behind(tmp_path):
+    """The converter writes into a partial folder and renames it when complete; SIGTERM removes it."""
+    from hero_slam_core.datasets.synthetic import generate_sequence
+
+    room = generate_sequence(tmp_path / "room", n_frames=300, width=320, height=240, seed=0, noise=False)
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    process = subprocess.Popen([sys.executable, "-m", "hero_slam_core.cli", "convert", "synthetic", str(room),
+                                "--out", str(bags / "room")], cwd=REPO, text=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    seen = ""
+    while not re.search(r"\b([1-9]\d)/300\b", seen):  # tqdm's count: ten frames or more
+        chunk = process.stderr.read(1)
+        assert chunk, f"the conversion ended before it was terminated: {seen}"
+        seen += chunk
+    process.terminate()
+    _, rest = process.communicate(timeout=60)
+    assert process.returncode == 130 and "hero-slam: convert interrupted: nothing written" in rest, seen + rest
+    assert "Traceback" not in rest and list(bags.iterdir()) == []
+
+
 def test_cuda_request_without_cuda_is_a_clear_error(tmp_path):
     import torch
 
