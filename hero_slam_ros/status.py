@@ -10,6 +10,7 @@ statuses are printed as they arrive until Ctrl-C.
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import rclpy
@@ -42,6 +43,7 @@ def run_status(once: bool, wait_s: float, with_values: bool, args: list[str] | N
     """Subscribe /diagnostics; ``once``: collect the newest status per name for ``wait_s`` s from
     the discovery of a publisher (given up after ``wait_s`` s without one), print them (sorted by
     name) and return :func:`worst_level`; otherwise print each as it arrives."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # also when started with it ignored (runtime.run_nodes)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(f"hero_slam_status_{os.getpid()}")
     newest: dict[str, DiagnosticStatus] = {}

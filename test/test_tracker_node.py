@@ -623,6 +623,16 @@ def test_hero_slam_status_prints_the_statuses_and_exits_with_the_worst_level(gra
     assert "profile:" not in out
     assert subprocess.run([*command, "--wait", "0"], cwd=ROOT, capture_output=True, text=True).returncode == 2
 
+    # Without --once: each status as it arrives, until Ctrl-C.
+    live = subprocess.Popen(command[:-1], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(live.stdout), daemon=True)
+    reader.start()
+    graph.spin_until(lambda: sum("tracker: tracking  WARN  paused" in line for line in lines) >= 2, "live statuses")
+    live.send_signal(signal.SIGINT)
+    graph.spin_until(lambda: live.poll() is not None, "hero-slam status to stop")
+    assert live.returncode == 0 and not any("Traceback" in line for line in lines)
+
 
 # ----------------------------------------------------------------------------- parameters
 
