@@ -115,6 +115,21 @@ def test_an_unreadable_frame_mid_run_is_skipped_with_a_warning(tmp_path):
     assert metrics["states"]["skipped"] == 1 and metrics["frames_seen"] == 8
 
 
+def terminated_after_ten_frames(*args) -> tuple[int, str]:
+    """``hero-slam ARGS`` on a 300-frame sequence, sent SIGTERM once its progress bar passed ten
+    frames; its exit status and stderr."""
+    process = subprocess.Popen([sys.executable, "-m", "hero_slam_core.cli", *map(str, args)], cwd=REPO, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen = ""
+    while not re.search(r"\b([1-9]\d)/300\b", seen):  # tqdm's count
+        chunk = process.stderr.read(1)
+        assert chunk, f"it ended before it was terminated: {seen}"
+        seen += chunk
+    process.terminate()
+    _, rest = process.communicate(timeout=120)
+    return process.returncode, seen + rest
+
+
 def test_sigterm_mid_run_writes_the_outputs_computed_so_far(tmp_path):
     """``timeout``, a scheduler's limit or ``docker stop`` send SIGTERM: the run ends as on Ctrl-C
     (outputs written, exit 130) instead of dying with only the appended trajectory."""
@@ -122,18 +137,10 @@ def test_sigterm_mid_run_writes_the_outputs_computed_so_far(tmp_path):
 
     room = generate_sequence(tmp_path / "room", n_frames=300, width=160, height=120, seed=0, noise=False)
     out = tmp_path / "out"
-    process = subprocess.Popen([sys.executable, "-m", "hero_slam_core.cli", "run", "--dataset", "synthetic", str(room),
-                                "--profile", "feature_metric", "--out", str(out)], cwd=REPO, text=True,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    seen = ""
-    while not re.search(r"\b([1-9]\d)/300\b", seen):  # tqdm's count: ten frames or more
-        chunk = process.stderr.read(1)
-        assert chunk, f"the run ended before it was terminated: {seen}"
-        seen += chunk
-    process.terminate()
-    _, rest = process.communicate(timeout=120)
-    assert process.returncode == 130, seen + rest
-    assert "interrupted (Ctrl-C or SIGTERM): writing the outputs computed so far" in rest
+    code, err = terminated_after_ten_frames("run", "--dataset", "synthetic", room, "--profile", "feature_metric",
+                                            "--out", out)
+    assert code == 130, err
+    assert "interrupted (Ctrl-C or SIGTERM): writing the outputs computed so far" in err
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True and 10 <= metrics["frames"] < 300
     assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == metrics["frames"]
@@ -146,18 +153,9 @@ def test_sigterm_mid_conversion_leaves_nothing_behind(tmp_path):
     room = generate_sequence(tmp_path / "room", n_frames=300, width=320, height=240, seed=0, noise=False)
     bags = tmp_path / "bags"
     bags.mkdir()
-    process = subprocess.Popen([sys.executable, "-m", "hero_slam_core.cli", "convert", "synthetic", str(room),
-                                "--out", str(bags / "room")], cwd=REPO, text=True, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE)
-    seen = ""
-    while not re.search(r"\b([1-9]\d)/300\b", seen):  # tqdm's count: ten frames or more
-        chunk = process.stderr.read(1)
-        assert chunk, f"the conversion ended before it was terminated: {seen}"
-        seen += chunk
-    process.terminate()
-    _, rest = process.communicate(timeout=60)
-    assert process.returncode == 130 and "hero-slam: convert interrupted: nothing written" in rest, seen + rest
-    assert "Traceback" not in rest and list(bags.iterdir()) == []
+    code, err = terminated_after_ten_frames("convert", "synthetic", room, "--out", bags / "room")
+    assert code == 130 and "hero-slam: convert interrupted: nothing written" in err, err
+    assert "Traceback" not in err and list(bags.iterdir()) == []
 
 
 def test_cuda_request_without_cuda_is_a_clear_error(tmp_path):
