@@ -150,7 +150,7 @@ def test_sigterm_mid_conversion_leaves_nothing_behind(tmp_path):
     """The converter writes into a partial folder and renames it when complete; SIGTERM removes it."""
     from hero_slam_core.datasets.synthetic import generate_sequence
 
-    room = generate_sequence(tmp_path / "room", n_frames=300, width=320, height=240, seed=0, noise=False)
+    room = generate_sequence(tmp_path / "room", n_frames=300, width=160, height=120, seed=0, noise=False)
     bags = tmp_path / "bags"
     bags.mkdir()
     code, err = terminated_after_ten_frames("convert", "synthetic", room, "--out", bags / "room")
