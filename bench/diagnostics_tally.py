@@ -8,7 +8,7 @@ from typing import Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 
-LEVELS = ("OK", "WARN", "ERROR", "STALE")
+from hero_slam_ros.diagnostics import LEVEL_NAMES, OK, level_of
 
 
 class DiagnosticsTally:
@@ -25,15 +25,15 @@ class DiagnosticsTally:
         if not self._measuring():
             return
         for status in msg.status:
-            level = LEVELS[ord(status.level)]
+            level = LEVEL_NAMES[level_of(status)]
             self.levels[status.name][level] += 1
-            if level != "OK":
+            if level_of(status) != OK:
                 self.problems[status.name][f"{level} {re.sub(r'[0-9]+([.][0-9]+)?', '#', status.message)}"] += 1
 
     def report(self) -> list[str]:
         lines = []
         for name, levels in sorted(self.levels.items()):
-            counts = ", ".join(f"{level} {levels[level]}" for level in LEVELS[:3])
+            counts = ", ".join(f"{level} {levels[level]}" for level in LEVEL_NAMES[:3])
             lines.append(f"/diagnostics '{name}': {sum(levels.values())} statuses, {counts}")
             lines += [f"    {n} x {text}" for text, n in self.problems[name].most_common(3)]
         return lines or ["/diagnostics: nothing received"]

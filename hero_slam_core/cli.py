@@ -132,7 +132,8 @@ def _parser() -> argparse.ArgumentParser:
     status.add_argument("--once", action="store_true",
                         help="print every node's newest status after --wait seconds and exit with the worst level "
                              "(0 OK, 1 WARN, 2 ERROR, 3 nothing received)")
-    status.add_argument("--wait", type=float, default=3.0, metavar="S", help="how long --once listens once a node is found (s)")
+    status.add_argument("--wait", type=float, default=3.0, metavar="S",
+                        help="how long --once listens once a node is found (s)")
     status.add_argument("--values", action="store_true", help="also the figures of each status")
 
     info = sub.add_parser("info", help="summary of a rosbag2: files, duration, topics, QoS (as ros2 bag info)")

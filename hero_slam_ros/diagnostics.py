@@ -23,6 +23,7 @@ DIAGNOSTICS_TOPIC = "/diagnostics"  # absolute: where every monitor listens
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
 OK, WARN, ERROR = (ord(level) for level in (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR))
+LEVEL_NAMES = ("OK", "WARN", "ERROR", "STALE")  # by level
 
 DIAGNOSTICS_SPEC = Spec("diagnostics_period_s", 1.0, "publish the node's health (diagnostic_msgs/DiagnosticArray) "
                         "on /diagnostics this often (s); 0 = never", minimum=0.0, maximum=3600.0)
@@ -53,6 +54,11 @@ class Health:
         return DiagnosticStatus(level=bytes([self.level]), name=name, message=self.message,  # level: a byte
                                 hardware_id=hardware_id,
                                 values=[KeyValue(key=k, value=v) for k, v in self.values.items()])
+
+
+def level_of(status: DiagnosticStatus) -> int:
+    """A received status's level as a number (the field is a byte)."""
+    return ord(status.level)
 
 
 def diagnostic_array(stamp: Time, statuses: list[DiagnosticStatus]) -> DiagnosticArray:

@@ -274,6 +274,14 @@ def use_large_image_transport() -> None:
         os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
 
 
+def honour_ctrl_c() -> None:
+    """(main thread) Ctrl-C raises KeyboardInterrupt even when the process was started with SIGINT
+    ignored, as rclpy's own handler would: a shell script's background job (no job control)
+    inherits it ignored, and a node then ignored the SIGINT of Ctrl-C, of launch or of a
+    benchmark, and never wrote its outputs."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
               until: Callable[[], bool] | None = None, switch_interval_s: float | None = None) -> int:
     """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
@@ -289,11 +297,9 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     Ctrl-C raises KeyboardInterrupt with the context still valid, so shutting down (joining
     workers, writing outputs, logging to /rosout) happens on a live context; SIGTERM (launch's
     escalation) keeps rclpy's handler, which shuts the context down first. Ctrl-C is honoured
-    even when the process was started with SIGINT ignored, as rclpy's own handler would: a shell
-    script's background job (no job control) inherits it ignored, and such a node then ignored
-    the SIGINT of Ctrl-C, of launch or of a benchmark, and never wrote its outputs.
+    even when the process was started with SIGINT ignored (:func:`honour_ctrl_c`).
     """
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    honour_ctrl_c()
     use_large_image_transport()
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)

@@ -10,7 +10,6 @@ statuses are printed as they arrive until Ctrl-C.
 from __future__ import annotations
 
 import os
-import signal
 import time
 
 import rclpy
@@ -18,15 +17,21 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from .diagnostics import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+from .diagnostics import (
+    DIAGNOSTICS_QOS,
+    DIAGNOSTICS_TOPIC,
+    ERROR,
+    LEVEL_NAMES,
+    level_of,
+)
+from .runtime import honour_ctrl_c
 
-LEVEL_NAMES = ("OK", "WARN", "ERROR", "STALE")
 NOTHING_RECEIVED = 3  # exit status of --once without any status (as a monitoring plugin's UNKNOWN)
 
 
 def status_lines(status: DiagnosticStatus, with_values: bool = False) -> list[str]:
     """``name  LEVEL  message``, then ``key: value`` lines when asked."""
-    lines = [f"{status.name}  {LEVEL_NAMES[ord(status.level)]}  {status.message}"]
+    lines = [f"{status.name}  {LEVEL_NAMES[level_of(status)]}  {status.message}"]
     if with_values:
         lines += [f"    {kv.key}: {kv.value}" for kv in status.values]
     return lines
@@ -36,14 +41,14 @@ def worst_level(statuses: dict[str, DiagnosticStatus]) -> int:
     """The exit status of ``--once``: the worst level (STALE counts as ERROR), 3 for none."""
     if not statuses:
         return NOTHING_RECEIVED
-    return max(min(ord(s.level), 2) for s in statuses.values())
+    return max(min(level_of(s), ERROR) for s in statuses.values())
 
 
 def run_status(once: bool, wait_s: float, with_values: bool, args: list[str] | None = None) -> int:
     """Subscribe /diagnostics; ``once``: collect the newest status per name for ``wait_s`` s from
     the discovery of a publisher (given up after ``wait_s`` s without one), print them (sorted by
     name) and return :func:`worst_level`; otherwise print each as it arrives."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # also when started with it ignored (runtime.run_nodes)
+    honour_ctrl_c()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(f"hero_slam_status_{os.getpid()}")
     newest: dict[str, DiagnosticStatus] = {}

@@ -18,6 +18,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
+from hero_slam_ros.diagnostics import level_of
+
 
 class NodeGraph:
     """``node`` (the node under test, with ``counters`` and ``warnings``) and a ``feeder`` node."""
@@ -95,11 +97,7 @@ class DiagnosticsRecorder:
         if not self.statuses:
             return "none"
         status = self.statuses[-1]
-        return f"level {level(status)}, {status.message!r}"
-
-
-def level(status: DiagnosticStatus) -> int:
-    return ord(status.level)
+        return f"level {level_of(status)}, {status.message!r}"
 
 
 def values(status: DiagnosticStatus) -> dict[str, str]:

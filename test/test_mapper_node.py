@@ -30,7 +30,6 @@ from rosgraph import (
     NodeGraph,
     check_params_file,
     interrupt_when_ready,
-    level,
     start_ns,
     stats_lines,
     values,
@@ -42,6 +41,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
 from hero_slam_core.io import read_mesh, read_tum_trajectory
 from hero_slam_ros import conversions as conv
+from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.mapper import (
     LATCHED_QOS,
     MAPPER_SPECS,
@@ -416,24 +416,24 @@ def test_diagnostics_say_what_the_mapper_does_and_what_is_wrong(graphs, room):
     graph.wait_matched()
     node, t0 = graph.mapper, start_ns()
     first = diag.wait_for(lambda s: True, "the first")
-    assert level(first) == 0 and first.message.startswith("waiting for keyframes on /keyframe/color"), first.message
+    assert level_of(first) == 0 and first.message.startswith("waiting for keyframes on /keyframe/color"), first.message
     assert values(first)["keyframes in the map"] == "0" and values(first)["age of the published mesh s"] == "-"
 
     bad = conv.rgb_image(room[0].color, conv.ns_to_stamp(t0), "camera")
     bad.encoding = "yuv422"
     graph.publish(room[0], t0, color=bad)
     status = diag.wait_for(lambda s: "rejected" in s.message, "a rejected keyframe")
-    assert level(status) == 1 and "1 keyframes rejected" in status.message and "yuv422" in status.message
+    assert level_of(status) == 1 and "1 keyframes rejected" in status.message and "yuv422" in status.message
 
     for k, i in enumerate(KEYFRAMES):  # faster than the first keyframe's fit: one or two are dropped
         graph.publish(room[i], t0 + (k + 1) * 1000)
     status = diag.wait_for(lambda s: "behind" in s.message, "a dropped keyframe")
-    assert level(status) == 1 and "keyframes dropped for the backlog" in status.message, status.message
+    assert level_of(status) == 1 and "keyframes dropped for the backlog" in status.message, status.message
     graph.spin_until(lambda: node.counters["keyframes"] + node.counters["dropped_backlog"] == 3, "the keyframes")
     mapped = node.counters["keyframes"]
     status = diag.wait_for(lambda s: values(s)["keyframes in the map"] == values(s)["keyframes mapped"] == str(mapped),
                            "the map of the keyframes")  # a keyframe is in the map before its adjustment ends
-    assert level(status) == 0 and status.message.startswith(f"map of {mapped} keyframes"), status.message
+    assert level_of(status) == 0 and status.message.startswith(f"map of {mapped} keyframes"), status.message
     assert [values(status)[k] for k in ("keyframes mapped", "keyframes received", "keyframes dropped")] == [
         str(mapped), "4", str(3 - mapped)]
     status = diag.wait_for(lambda s: values(s)["meshes published"] != "0", "a mesh")
@@ -443,7 +443,7 @@ def test_diagnostics_say_what_the_mapper_does_and_what_is_wrong(graphs, room):
     assert node.set_parameters([Parameter("sync_warning_s", value=0.2)])[0].successful
     graph.publish(room[0], t0 + 9000, parts=("color", "depth", "pose"))  # no camera_info
     status = diag.wait_for(lambda s: "incomplete" in s.message, "an incomplete keyframe")
-    assert level(status) == 1 and "missing /keyframe/camera_info" in status.message, status.message
+    assert level_of(status) == 1 and "missing /keyframe/camera_info" in status.message, status.message
     assert node.counters["errors"] == 0
 
 

@@ -29,7 +29,6 @@ from rosgraph import (
     NodeGraph,
     check_params_file,
     interrupt_when_ready,
-    level,
     start_ns,
     stats_lines,
     values,
@@ -45,6 +44,7 @@ from hero_slam_core.features.superpoint import SuperPoint
 from hero_slam_core.io import read_mesh, read_tum_trajectory
 from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
+from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.mapper import LATCHED_QOS, MAP_OUTPUT_SPECS
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.slam import SlamNodes
@@ -185,12 +185,12 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
     assert mapper.counters["keyframes"] == 3
     # Both nodes of the process report on /diagnostics, the mapper on the tracker's map.
     status = diagnostics["mapper: mapping"].wait_for(lambda s: values(s)["keyframes in the map"] == "3", "the map")
-    assert (level(status), status.message) == (0, "publishing the tracker's map of 3 keyframes"), status.message
+    assert (level_of(status), status.message) == (0, "publishing the tracker's map of 3 keyframes"), status.message
     assert int(values(status)["meshes published"]) >= 1 and values(status)["age of the published mesh s"] != "-"
     status = diagnostics["tracker: tracking"].wait_for(lambda s: values(s)["frames tracked"] == str(N_FRAMES + 1),
                                                        "every frame tracked")
     assert values(status)["state"] == "ok" and values(status)["profile"] == "hybrid" and values(status)["keyframes"] == "3"
-    assert level(status) == 0 or status.message.startswith("no synchronised frame"), status.message  # input ended
+    assert level_of(status) == 0 or status.message.startswith("no synchronised frame"), status.message  # input ended
     truth_mesh = trimesh.load(room.mesh_path, process=False)
     truth_mesh.apply_transform(first)  # the tracker's odom frame is frame 0's camera
     surface = cKDTree(trimesh.sample.sample_surface(truth_mesh, 200_000, seed=0)[0])

@@ -32,7 +32,6 @@ from rosgraph import (
     NodeGraph,
     check_params_file,
     interrupt_when_ready,
-    level,
     start_ns,
     stats_lines,
     values,
@@ -46,6 +45,7 @@ from hero_slam_core.io import read_tum_trajectory
 from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
+from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, prepare_delay
 
@@ -551,7 +551,7 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
     node = graph.tracker
     frames = itertools.cycle(room[:2])
     first = diag.wait_for(lambda s: True, "the first")
-    assert (level(first), first.message) == (0, "waiting for the first frame")
+    assert (level_of(first), first.message) == (0, "waiting for the first frame")
     assert values(first)["profile"] == "feature_metric" and values(first)["frames tracked"] == "0"
 
     def track(n=1, **publish):
@@ -563,30 +563,30 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
 
     tracked = track(4)
     status = diag.wait_for(lambda s: values(s)["frames tracked"] == str(tracked), "4 frames tracked")
-    assert level(status) == 0 and "(ok)" in status.message and values(status)["state"] == "ok", status
+    assert level_of(status) == 0 and "(ok)" in status.message and values(status)["state"] == "ok", status
     assert float(values(status)["stamp to odometry ms"]) > 0 and values(status)["keyframes"] == "1"
 
     assert graph.call("pause").success
     status = diag.wait_for(lambda s: "paused" in s.message, "paused")
-    assert level(status) == 1 and status.message == "paused: frames are dropped until ~/resume"
+    assert level_of(status) == 1 and status.message == "paused: frames are dropped until ~/resume"
     assert graph.call("resume").success
     status = diag.wait_for(lambda s: "paused" not in s.message, "resumed")
-    assert level(status) == 0
+    assert level_of(status) == 0
 
     bad = conv.rgb_image(room[0].color, conv.ns_to_stamp(0), "camera_color_optical_frame")
     bad.encoding = "yuv422"
     graph.publish(room[0], time.time_ns(), color=bad)
     status = diag.wait_for(lambda s: "rejected" in s.message, "a rejected frame")
-    assert level(status) == 1 and "1 frames rejected" in status.message and "'yuv422'" in status.message, status
+    assert level_of(status) == 1 and "1 frames rejected" in status.message and "'yuv422'" in status.message, status
 
     noise = conv.rgb_image(np.random.default_rng(0).random(room[0].color.shape), conv.ns_to_stamp(0), "c")
     track(color=noise)
     status = diag.wait_for(lambda s: values(s)["state"] == "lost", "tracking lost")
-    assert level(status) == 2 and status.message.startswith("tracking lost at t="), status
+    assert level_of(status) == 2 and status.message.startswith("tracking lost at t="), status
     tracked = track()
     status = diag.wait_for(lambda s: values(s)["frames tracked"] == str(tracked), "a good frame after the lost one")
-    assert values(status)["state"] == "ok" and level(status) < 2 and values(status)["frames lost"] == "1", status
-    assert level(diag.wait_for(lambda s: True, "a status after the next period")) == 0
+    assert values(status)["state"] == "ok" and level_of(status) < 2 and values(status)["frames lost"] == "1", status
+    assert level_of(diag.wait_for(lambda s: True, "a status after the next period")) == 0
 
     # Depth stops: the status names the silent topic (sync_warning_s can be set at run time).
     assert node.set_parameters([Parameter("sync_warning_s", value=0.3)])[0].successful
@@ -596,7 +596,7 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
         graph.publish(room[0], time.time_ns(), send_depth=False)
         graph.spin_for(0.05)
     status = diag.statuses[-1]
-    assert level(status) == 1 and "waiting for /depth/image" in status.message, status
+    assert level_of(status) == 1 and "waiting for /depth/image" in status.message, status
     assert "/color/image" not in status.message
     assert node.counters["errors"] == 0
 
