@@ -127,6 +127,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="start once every played topic has a subscriber (then --delay)")
     play.add_argument("--reliable", action="store_true",
                       help="publish every topic reliable (recorded camera topics are best effort)")
+    play.add_argument("--late-warning-ms", type=float, default=100.0, metavar="MS",
+                      help="warn when a message is published this much behind the bag's timing")
 
     status = sub.add_parser("status", help="the running nodes' health on /diagnostics (needs hero_slam_ros)")
     status.add_argument("--once", action="store_true",
@@ -195,7 +197,7 @@ def _replay(args: argparse.Namespace) -> int:
     params = {"bag": str(args.bag), "rate": repr(float(args.rate)), "loop": str(args.loop).lower(),
               "clock": str(args.clock).lower(), "start_offset": repr(float(args.start_offset)),
               "delay": repr(float(args.delay)), "wait_for_subscribers": str(args.wait_for_subscribers).lower(),
-              "qos": "reliable" if args.reliable else "recorded"}
+              "qos": "reliable" if args.reliable else "recorded", "late_warning_ms": repr(float(args.late_warning_ms))}
     if args.topics:
         params["topics"] = "[" + ",".join(args.topics) + "]"
     return replay_main(["hero-slam-replay", "--ros-args", *[a for k, v in params.items() for a in ("-p", f"{k}:={v}")]])

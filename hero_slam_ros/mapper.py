@@ -541,6 +541,7 @@ class MapperNode(WorkerNode):
             return False
         frame, pose = decoded
         self._newest_input = (frame.timestamp, item.stamp)
+        self.hardware_id = item.color.header.frame_id  # /diagnostics: the camera the keyframes come from
         try:
             adjusted = self.builder.add_keyframe(frame, pose)
         except ValueError as exc:

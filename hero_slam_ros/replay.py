@@ -10,8 +10,13 @@ the start until every played topic has a matched subscription (as ROS 1's ``rosb
 however long a fixed ``delay``. ``loop`` starts over at the end; otherwise the node reports and
 exits when the bag is done.
 
+A message published more than ``late_warning_ms`` behind its schedule is logged (the machine or
+the bag's storage cannot keep up with the rate), and the node reports on ``/diagnostics`` (status
+``replay: playback``) what it plays, how far it is and whether it keeps the bag's timing, once
+more when it ends: OK while on schedule, WARN when behind, ERROR when the bag could not be read.
+
 For tests and benchmarks: ``published`` (messages per topic), ``lateness_ms`` (publish time
-minus scheduled time of every message), ``finished`` (an Event).
+minus scheduled time of the newest ``LATENESS_KEPT`` messages), ``finished`` (an Event).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import importlib
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -32,6 +37,7 @@ from hero_slam_core.errors import DatasetError
 from hero_slam_core.timestamps import NS_PER_S
 
 from .conversions import ns_to_stamp
+from .diagnostics import DIAGNOSTICS_SPEC, ERROR, WARN, Health
 from .parameters import NodeParameters, ParameterError, Spec
 from .runtime import WorkerNode, run_nodes
 
@@ -39,6 +45,7 @@ NODE_NAME = "replay"
 CLOCK_PERIOD_S = 0.025  # /clock while waiting for the next message: 40 Hz, as ros2 bag play
 PROGRESS_PERIOD_S = 5.0
 SUBSCRIBER_POLL_S = 0.05
+LATENESS_KEPT = 100_000  # the newest messages' lateness kept for ``lateness_ms`` (a looping replay runs for days)
 
 
 def _positive(value: float) -> str | None:
@@ -58,6 +65,9 @@ REPLAY_SPECS: list[Spec] = [
     Spec("qos", "recorded", "recorded: each topic's recorded QoS (cameras: best effort, which may drop large "
          "images); reliable: every topic reliable (with the tracker's qos reliable: no frame lost)",
          choices=("recorded", "reliable")),
+    Spec("late_warning_ms", 100.0, "warn (log, /diagnostics) when a message is published this much behind the "
+         "bag's timing (ms)", minimum=1.0, maximum=60000.0),
+    DIAGNOSTICS_SPEC,
 ]
 
 
@@ -92,7 +102,7 @@ class ReplayNode(WorkerNode):
     """Plays a rosbag2; see the module docstring."""
 
     node_name = NODE_NAME
-    worker_role = "replay"
+    worker_role = "playback"
     worker_join_s = 10.0
 
     def _setup(self) -> None:
@@ -136,9 +146,17 @@ class ReplayNode(WorkerNode):
         clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
         self._clock_pub = self.create_publisher(Clock, "/clock", clock_qos) if p["clock"] else None
         self.published: Counter[str] = Counter()
-        self.lateness_ms: list[float] = []
+        self.counters: Counter[str] = Counter({"errors": 0, "late": 0})
+        self.lateness_ms: deque[float] = deque(maxlen=LATENESS_KEPT)
+        self._period_lateness: list[float] = []  # since the last /diagnostics report (under _report_lock)
+        self._report_lock = threading.Lock()
+        self._phase = "starting"  # waiting, delay, playing, done or failed: what /diagnostics says
+        self._failure = ""
+        self._position_ns = self._start_ns
+        self.hardware_id = str(self.bag)
         self.finished = threading.Event()
         self.loops = 0
+        self._start_reports(0.0, p["diagnostics_period_s"])
         self._start_worker(self._play, "hero-slam-replay")
         duration = (self._end_ns - self._start_ns) / NS_PER_S
         self.get_logger().info(f"playing {self.bag} ({duration:.1f} s, {len(self._topics)} topics) at "
@@ -166,6 +184,7 @@ class ReplayNode(WorkerNode):
         last_report = started - PROGRESS_PERIOD_S  # name them at once, then every few seconds
         while True:
             missing = [t for t, pub in self._bag_publishers.items() if pub.get_subscription_count() == 0]
+            self._phase = f"waiting for a subscriber on {', '.join(missing)}" if missing else "starting"
             if not missing:
                 self.get_logger().info(f"every topic has a subscriber after {time.monotonic() - started:.1f} s")
                 return True
@@ -180,8 +199,11 @@ class ReplayNode(WorkerNode):
         try:
             if self.params["wait_for_subscribers"] and not self._wait_for_subscribers():
                 return
-            with self._cond:
-                self._cond.wait_for(lambda: self._stop, timeout=self.params["delay"])
+            if self.params["delay"] > 0:
+                self._phase = f"waiting {self.params['delay']:g} s before playing"
+                with self._cond:
+                    self._cond.wait_for(lambda: self._stop, timeout=self.params["delay"])
+            self._phase = "playing"
             while not self._stop:
                 if not self._play_once():
                     return
@@ -190,11 +212,16 @@ class ReplayNode(WorkerNode):
                     break
             total = sum(self.published.values())
             late = sorted(self.lateness_ms) or [0.0]
+            self._phase = "done"
             self.get_logger().info(f"done: {total} messages from {self.bag}; published behind schedule by "
                                    f"{late[len(late) // 2]:.2f} ms median, {late[-1]:.2f} ms at most")
         except DatasetError as exc:
-            self._warn("bag", f"replay stopped: {exc}", error=True)
+            self._failure = f"replay stopped: {exc}"
+            self._phase = "failed"
+            self._warn("bag", self._failure, error=True)
         finally:
+            if self.params["diagnostics_period_s"] > 0 and not self._stop:
+                self._guarded("diagnostics", self._publish_health)  # how it ended, before the process exits
             self.finished.set()
 
     def _play_once(self) -> bool:
@@ -210,8 +237,7 @@ class ReplayNode(WorkerNode):
                 if not self._wait_until(deadline, t_ns):
                     return False
                 self._bag_publishers[connection.topic].publish(bytes(raw))
-                self.lateness_ms.append(1000 * (time.monotonic() - deadline))
-                self.published[connection.topic] += 1
+                self._published(connection.topic, t_ns, 1000 * (time.monotonic() - deadline))
                 if time.monotonic() - last_report >= PROGRESS_PERIOD_S:
                     last_report = time.monotonic()
                     self.get_logger().info(f"at {(t_ns - self._start_ns) / NS_PER_S:.1f} of "
@@ -222,6 +248,50 @@ class ReplayNode(WorkerNode):
         finally:
             reader.close()
         return True
+
+    def _published(self, topic: str, t_ns: int, late_ms: float) -> None:
+        self.published[topic] += 1
+        self._position_ns = t_ns
+        self.lateness_ms.append(late_ms)
+        with self._report_lock:
+            self._period_lateness.append(late_ms)
+        if late_ms > self.params["late_warning_ms"]:
+            self.counters["late"] += 1
+            self._warn("late", f"{topic} at {(t_ns - self._start_ns) / NS_PER_S:.2f} s published {late_ms:.0f} ms "
+                       f"behind the bag's timing ({self.counters['late']} messages late so far): this machine "
+                       f"or the bag's storage cannot keep up at rate {self.params['rate']:g}")
+
+    def health(self, period: float, delta: Counter) -> Health:
+        """(any thread) /diagnostics: ERROR once the bag could not be read, WARN when messages were
+        published more than ``late_warning_ms`` behind the bag's timing in the period."""
+        with self._report_lock:
+            late, self._period_lateness = self._period_lateness, []
+        duration = (self._end_ns - self._start_ns) / NS_PER_S
+        position = (self._position_ns - self._start_ns) / NS_PER_S
+        rate = self.params["rate"]
+        summary = {"playing": f"playing {self.bag.name} at {rate:g}x: {position:.1f} of {duration:.1f} s"
+                              + (f", pass {self.loops + 1}" if self.params["loop"] else ""),
+                   "done": f"done: {sum(self.published.values())} messages of {self.bag.name} played"}
+        health = Health(summary.get(self._phase, self._phase))
+        if self._phase == "failed":
+            health.problem(ERROR, self._failure)
+        self._report_errors(health, period, delta)
+        limit = self.params["late_warning_ms"]
+        if delta["late"]:
+            health.problem(WARN, f"behind the bag's timing: {delta['late']} of {len(late)} messages in the last "
+                           f"{period:.3g} s published over {limit:g} ms late (at most {max(late):.0f} ms; rate "
+                           f"{rate:g}x)")
+        late.sort()
+        health.values.update({
+            "state": self._phase if self._phase in ("playing", "done", "failed") else "waiting",
+            "bag": str(self.bag), "rate": f"{rate:g}", "position (s)": f"{position:.2f}",
+            "duration (s)": f"{duration:.2f}", "passes completed": str(self.loops),
+            "messages published": str(sum(self.published.values())), "messages in the period": str(len(late)),
+            "late median in the period (ms)": f"{late[len(late) // 2]:.2f}" if late else "",
+            "late at most in the period (ms)": f"{late[-1]:.2f}" if late else "",
+            "messages late": str(self.counters["late"]),
+        })
+        return health
 
 
 def main(args: list[str] | None = None) -> int:

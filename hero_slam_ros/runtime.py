@@ -129,6 +129,7 @@ class WorkerNode(WarningsMixin, Node):
     node_name = "node"
     worker_role = "worker"  # in the message when the thread does not stop; the diagnostic task's name
     worker_join_s = 30.0
+    hardware_id = ""  # the status's hardware_id: what the node's data comes from (a camera's frame, a bag)
 
     def __init__(self, **kwargs):
         """Keyword arguments go to :class:`rclpy.node.Node` (``context``, ``parameter_overrides``...)."""
@@ -140,6 +141,7 @@ class WorkerNode(WarningsMixin, Node):
         self._warning_log = WarningLog(self.get_logger())
         self._stats_window = CounterWindow()  # the stats line's
         self._health_window = CounterWindow()  # /diagnostics'
+        self._health_lock = threading.Lock()  # a worker may report too (the replay's last status)
         try:
             self._setup()
         except BaseException:
@@ -181,11 +183,13 @@ class WorkerNode(WarningsMixin, Node):
         raise NotImplementedError
 
     def _publish_health(self) -> None:
-        health = self.health(*self._health_window.advance(self._counts()))
-        health.values.update({"errors": str(self.counters["errors"]), "warnings": str(sum(self.warnings.values())),
-                              "last warning": first_line(self.last_warning)})
-        self._diagnostics_pub.publish(diagnostic_array(
-            self.get_clock().now().to_msg(), [health.status(f"{self.get_name()}: {self.worker_role}")]))
+        with self._health_lock:
+            health = self.health(*self._health_window.advance(self._counts()))
+            health.values.update({"errors": str(self.counters["errors"]),
+                                  "warnings": str(sum(self.warnings.values())),
+                                  "last warning": first_line(self.last_warning)})
+            self._diagnostics_pub.publish(diagnostic_array(self.get_clock().now().to_msg(), [
+                health.status(f"{self.get_name()}: {self.worker_role}", self.hardware_id)]))
 
     def _report_errors(self, health: Health, period: float, delta: Counter) -> None:
         """A worker step that failed in the period (a bug: its traceback is in the log) is an ERROR."""

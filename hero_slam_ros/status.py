@@ -30,9 +30,10 @@ NOTHING_RECEIVED = 3  # exit status of --once without any status (as a monitorin
 
 
 def status_lines(status: DiagnosticStatus, with_values: bool = False) -> list[str]:
-    """``name  LEVEL  message``, then ``key: value`` lines when asked."""
+    """``name  LEVEL  message``, then the hardware id and ``key: value`` lines when asked."""
     lines = [f"{status.name}  {LEVEL_NAMES[level_of(status)]}  {status.message}"]
     if with_values:
+        lines += [f"    hardware id: {status.hardware_id}"] if status.hardware_id else []
         lines += [f"    {kv.key}: {kv.value}" for kv in status.values]
     return lines
 

@@ -758,6 +758,7 @@ class TrackerNode(WorkerNode):
         stamp = item.color.header.stamp
         seconds = frame.timestamp
         odom, child, state = self.params["odom_frame"], self._child_frame(item.color.header.frame_id), result.state
+        self.hardware_id = item.color.header.frame_id  # /diagnostics: the camera the frames come from
         if state == "lost":
             self._warn("lost", f"tracking lost at t={seconds:.6f} ({result.message or 'no verified pose'}): "
                        f"odometry covariance is {TRACKING_VARIANCE['lost']:g} until it recovers")

@@ -434,6 +434,7 @@ def test_diagnostics_say_what_the_mapper_does_and_what_is_wrong(graphs, room):
     status = diag.wait_for(lambda s: values(s)["keyframes in the map"] == values(s)["keyframes mapped"] == str(mapped),
                            "the map of the keyframes")  # a keyframe is in the map before its adjustment ends
     assert level_of(status) == 0 and status.message.startswith(f"map of {mapped} keyframes"), status.message
+    assert first.hardware_id == "" and status.hardware_id == "camera"  # the keyframes' camera frame
     assert [values(status)[k] for k in ("keyframes mapped", "keyframes received", "keyframes dropped")] == [
         str(mapped), "4", str(3 - mapped)]
     status = diag.wait_for(lambda s: values(s)["meshes published"] != "0", "a mesh")

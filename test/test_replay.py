@@ -6,6 +6,7 @@ a domain of their own, spun by one executor.
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from collections import defaultdict
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
@@ -30,6 +32,7 @@ from hero_slam_core.errors import DatasetError
 from hero_slam_core.evaluation.trajectory import ate
 from hero_slam_core.io.message_fields import pose_matrix
 from hero_slam_ros import conversions as conv
+from hero_slam_ros.diagnostics import ERROR, OK, WARN, level_of
 from hero_slam_ros.replay import ReplayNode
 from hero_slam_ros.slam import GIL_SWITCH_INTERVAL_S, SlamNodes
 
@@ -79,13 +82,27 @@ class Recorder:
         self.subs = [self.node.create_subscription(kind, name, lambda m, n=name: self.got[n].append(
             (time.monotonic(), m)), qos) for name, (kind, qos) in topics.items()]
 
+    def statuses(self, name: str = "replay: playback") -> list:
+        """The /diagnostics statuses named ``name`` received so far (when recorded)."""
+        return [s for _, m in self.got["/diagnostics"] for s in m.status if s.name == name]
+
+
+def status_values(status) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
+def ended(recorder: Recorder) -> bool:
+    """The replay's status on how it ended has arrived."""
+    return any(status_values(s)["state"] in ("done", "failed") for s in recorder.statuses())
+
 
 def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, room):
     rclpy.init(context=context)
     recorder = Recorder(context, {"/camera/color/image_raw": (Image, BEST_EFFORT),
                                   "/camera/depth/image_raw": (Image, BEST_EFFORT),
                                   "/camera/color/camera_info": (CameraInfo, BEST_EFFORT),
-                                  "/ground_truth/pose": (PoseStamped, RELIABLE), "/clock": (Clock, BEST_EFFORT)})
+                                  "/ground_truth/pose": (PoseStamped, RELIABLE), "/clock": (Clock, BEST_EFFORT),
+                                  "/diagnostics": (DiagnosticArray, RELIABLE)})
     replay = ReplayNode(context=context, parameter_overrides=[
         Parameter("bag", value=str(bag)), Parameter("rate", value=1.0), Parameter("clock", value=True),
         Parameter("wait_for_subscribers", value=True), Parameter("delay", value=0.5)])
@@ -95,7 +112,8 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
     try:
         spin_until(executor, replay.finished.is_set, "the end of the bag")
         spin_until(executor, lambda: len(recorder.got["/ground_truth/pose"]) == len(room), "the last messages", 5)
-        assert set(replay.warnings) == {"types"} and "/tf" in replay.last_warnings["types"]  # no tf2_msgs wheel
+        # No tf2_msgs wheel; and a message may be published 100 ms late on a loaded machine (warned about).
+        assert set(replay.warnings) - {"late"} == {"types"} and "/tf" in replay.last_warnings["types"]
         stamps = [round(f.timestamp * 1e9) for f in room]
         for topic in ("/camera/color/image_raw", "/camera/depth/image_raw", "/camera/color/camera_info",
                       "/ground_truth/pose"):
@@ -113,6 +131,19 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
         clock = [conv.stamp_to_ns(m.clock) for _, m in recorder.got["/clock"]]
         # Best effort (ClockQoS) may drop one: the clock runs forward to within one clock period of the end.
         assert clock == sorted(clock) and 0 <= stamps[-1] - clock[-1] <= 30_000_000 and len(clock) > len(room)
+        # /diagnostics: once a second where it is in the 20 s bag, then once more how it ended.
+        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+        statuses = recorder.statuses()
+        playing = [s for s in statuses if status_values(s)["state"] == "playing"]
+        assert len(playing) >= 15 and all(s.hardware_id == str(bag) for s in statuses)
+        positions = [float(status_values(s)["position (s)"]) for s in playing]
+        assert positions == sorted(positions) and 0 <= positions[0] < 2 and 18 < positions[-1] <= 20
+        on_time = [s for s in playing if level_of(s) == OK]
+        assert len(on_time) >= 0.8 * len(playing)  # a message 100 ms late on a loaded machine is a WARN, rightly
+        assert on_time[0].message.startswith("playing room at 1x: ") and on_time[0].message.endswith(" of 20.0 s")
+        last = status_values(statuses[-1])
+        assert last["state"] == "done" and last["messages published"] == str(sum(replay.published.values()))
+        assert last["duration (s)"] == "19.97" and last["passes completed"] == "1"
     finally:
         replay.destroy_node()
         recorder.node.destroy_node()
@@ -175,6 +206,63 @@ def test_waits_for_a_subscriber_on_every_played_topic(context, bag, room):
         if recorder is not None:
             recorder.node.destroy_node()
         executor.shutdown()
+
+
+def test_messages_behind_the_bag_timing_are_warned_about(context, bag):
+    """At 1000x the 20 s bag is due within 20 ms: its 2400 messages cannot all be on time."""
+    rclpy.init(context=context)
+    recorder = Recorder(context, {"/diagnostics": (DiagnosticArray, RELIABLE)})
+    replay = ReplayNode(context=context, parameter_overrides=[
+        Parameter("bag", value=str(bag)), Parameter("rate", value=1000.0), Parameter("late_warning_ms", value=20.0),
+        Parameter("diagnostics_period_s", value=0.05)])
+    executor = SingleThreadedExecutor(context=context)
+    for node in (replay, recorder.node):
+        executor.add_node(node)
+    try:
+        spin_until(executor, replay.finished.is_set, "the end of the bag")
+        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+        assert replay.counters["late"] > 0 and max(replay.lateness_ms) > 20
+        assert "behind the bag's timing" in replay.last_warnings["late"] and "rate 1000" in replay.last_warnings["late"]
+        behind = [s for s in recorder.statuses() if level_of(s) == WARN]
+        assert behind and behind[-1].message.startswith("behind the bag's timing: ")
+        assert "published over 20 ms late" in behind[-1].message
+        values = status_values(behind[-1])
+        assert float(values["late at most in the period (ms)"]) > 20 and int(values["messages late"]) > 0
+    finally:
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
+
+
+def test_a_bag_that_cannot_be_read_ends_the_replay_with_an_error_status(context, bag, tmp_path):
+    """Garbage near the end of the database: the bag opens, its last messages cannot be read."""
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(bag, corrupt)
+    db = next(corrupt.glob("*.db3"))
+    data = bytearray(db.read_bytes())
+    at = int(0.95 * len(data))
+    data[at: at + 65536] = b"\xff" * 65536
+    db.write_bytes(bytes(data))
+    rclpy.init(context=context)
+    recorder = Recorder(context, {"/diagnostics": (DiagnosticArray, RELIABLE)})
+    replay = ReplayNode(context=context, parameter_overrides=[Parameter("bag", value=str(corrupt)),
+                                                              Parameter("rate", value=100.0)])
+    executor = SingleThreadedExecutor(context=context)
+    for node in (replay, recorder.node):
+        executor.add_node(node)
+    try:
+        spin_until(executor, replay.finished.is_set, "the end of the replay")
+        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+        last = recorder.statuses()[-1]
+        assert level_of(last) == ERROR and status_values(last)["state"] == "failed"
+        assert 0 < float(status_values(last)["position (s)"]) < 20  # it played the part it could read
+        assert last.message.startswith(f"replay stopped: {corrupt}: reading failed: ")
+        assert replay.last_warnings["bag"] == last.message
+    finally:
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
+        shutil.rmtree(corrupt)
 
 
 def test_bad_replay_requests(context, bag, tmp_path, capsys):

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -47,6 +48,7 @@ from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
 from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
+from hero_slam_ros.status import status_lines
 from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, prepare_delay
 
 pytestmark = pytest.mark.usefixtures("ros_domain")  # env set before any rclpy.init
@@ -553,6 +555,7 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
     first = diag.wait_for(lambda s: True, "the first")
     assert (level_of(first), first.message) == (0, "waiting for the first frame")
     assert values(first)["profile"] == "feature_metric" and values(first)["frames tracked"] == "0"
+    assert first.hardware_id == ""  # no camera seen yet
 
     def track(n=1, **publish):
         before = node.counters["processed"]
@@ -565,6 +568,7 @@ def test_diagnostics_say_how_tracking_goes_and_name_what_is_wrong(graphs, room):
     status = diag.wait_for(lambda s: values(s)["frames tracked"] == str(tracked), "4 frames tracked")
     assert level_of(status) == 0 and "(ok)" in status.message and values(status)["state"] == "ok", status
     assert float(values(status)["stamp to odometry ms"]) > 0 and values(status)["keyframes"] == "1"
+    assert status.hardware_id == "camera_color_optical_frame"  # the colour images' frame: which camera
 
     assert graph.call("pause").success
     status = diag.wait_for(lambda s: "paused" in s.message, "paused")
@@ -622,6 +626,12 @@ def test_hero_slam_status_prints_the_statuses_and_exits_with_the_worst_level(gra
     assert code == 1 and "tracker: tracking  WARN  paused: frames are dropped until ~/resume" in out, out
     assert "profile:" not in out
     assert subprocess.run([*command, "--wait", "0"], cwd=ROOT, capture_output=True, text=True).returncode == 2
+    # With --values, a status's hardware id (the camera's frame, the bag) comes before its figures.
+    bag = DiagnosticStatus(level=b"\x01", name="replay: playback", message="behind", hardware_id="/bags/a",
+                           values=[KeyValue(key="rate", value="2")])
+    assert status_lines(bag, with_values=True) == ["replay: playback  WARN  behind", "    hardware id: /bags/a",
+                                                   "    rate: 2"]
+    assert status_lines(bag) == ["replay: playback  WARN  behind"]
 
     # Without --once: each status as it arrives, until Ctrl-C.
     live = subprocess.Popen(command[:-1], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
