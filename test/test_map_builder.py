@@ -16,7 +16,7 @@ from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequen
 from hero_slam_core.evaluation.mesh_metrics import visible_mask
 from hero_slam_core.mapping.export import (
     MeshSource,
-    band_block,
+    band_reach,
     extract_mesh,
     grid_shape,
     observed_points,
@@ -116,31 +116,38 @@ def test_mesh_and_cloud_lie_on_the_generators_surfaces(built, surface):
 
 
 def test_the_mesh_queries_the_field_near_measured_depth_only(built, surface):
-    """Marching cubes in the band around the keyframes' depth points gives the faces the dense
-    grid gives after culling (every cube queried, then culled), except zero crossings beyond the
-    band around every depth point, and it queries part of the room only."""
+    """Marching cubes in the band within the truncation distance of the keyframes' depth points
+    gives the faces the dense grid gives after culling (every cube queried, then culled), except
+    zero crossings beyond the band around every depth point, and it queries part of the room only."""
     builder, _ = built
     with builder.lock:
         source = MeshSource.capture(builder.field, builder.bounds, builder.keyframes)
-    voxel, tolerance = 0.03, 0.05
-    band = extract_mesh(source, voxel, builder.device, cull_tolerance=tolerance)
+    voxel, tolerance, distance = 0.03, 0.1, 0.05
+    band = extract_mesh(source, voxel, builder.device, cull_tolerance=tolerance, band_distance=distance)
     dense = extract_mesh(replace(source, cull_poses=None), voxel, builder.device)  # no band, no culling
     seen = visible_mask(dense.vertices, source.cull_poses, source.cull_camera, source.cull_depths, tolerance)
     kept = dense.vertices[np.unique(dense.faces[seen[dense.faces].all(axis=1)])]
     assert len(band.faces) > 1000
     assert cKDTree(kept).query(band.vertices)[0].max() < 1e-6  # nothing new, nothing moved
-    block = band_block(voxel, tolerance)
-    assert block * voxel >= tolerance
-    points = np.concatenate(observed_points(source, block * voxel))
+    reach = band_reach(voxel, distance)
+    assert reach == 2 and band_reach(voxel, 0.06) == 2 and band_reach(voxel, 0.01) == 1
+    points = np.concatenate(observed_points(source, voxel))
     missing = kept[cKDTree(band.vertices).query(kept)[0] > 1e-6]
-    if len(missing):  # what the band leaves out lies beyond it (less the one cube a face spans)
-        assert cKDTree(points).query(missing, p=np.inf)[0].min() > (block - 1) * voxel - 1e-6
+    assert len(missing)  # the dense grid has zero crossings that no measurement supports
+    # What the band leaves out lies beyond it (less the one cube a face spans), on some axis.
+    assert cKDTree(points).query(missing, p=np.inf)[0].min() > (reach - 1) * voxel - 1e-6
     # At this toy resolution (80x60, 3 keyframes) a tenth goes, mostly floaters: the band's mesh
-    # lies closer to the true surfaces than the dense one (at 320x240 and up nothing went).
+    # lies closer to the true surfaces than the dense one.
     assert len(missing) < 0.15 * len(kept), (len(missing), len(kept))
     assert np.percentile(surface.query(band.vertices)[0], 90) < np.percentile(surface.query(kept)[0], 90)
     shape = grid_shape(source.bounds, voxel)
-    assert surface_band([points], source.bounds[:, 0], shape, voxel, block).mean() < 0.9
+    cubes = surface_band([points], source.bounds[:, 0], shape, voxel, reach)
+    assert cubes.mean() < 0.9
+    # Exactly the cubes within ``reach`` of a point's cube on every axis.
+    one = surface_band([source.bounds[:, :1].T + voxel * np.array([[2.5, 3.5, 4.5]])], source.bounds[:, 0], shape,
+                       voxel, reach)
+    assert {tuple(c) for c in np.argwhere(one)} == {(x, y, z) for x in range(0, 5) for y in range(1, 6)
+                                                      for z in range(2, 7)}
 
 
 def test_a_map_without_measured_depth_in_its_bounds_has_an_empty_mesh_and_says_why(built, caplog):

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import torch
 import trimesh
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import maximum_filter1d
 from skimage.measure import marching_cubes
 
 from ..evaluation.mesh_metrics import visible_mask
@@ -98,47 +98,47 @@ def grid_shape(bounds: np.ndarray, voxel: float) -> tuple[int, ...]:
     return tuple(len(np.arange(lo, hi + 0.5 * voxel, voxel)) for lo, hi in bounds)
 
 
-def band_block(voxel: float, cull_tolerance: float) -> int:
-    """Cubes per side of the surface band's blocks: at least the culling tolerance, so every
-    vertex that culling could keep behind a measured point lies in the band."""
-    return max(1, math.ceil(cull_tolerance / voxel - 1e-9))
+def band_reach(voxel: float, distance: float) -> int:
+    """Cubes on each side of a measured point that the surface band takes: ``distance``, at least one."""
+    return max(1, math.ceil(distance / voxel - 1e-9))
 
 
 def surface_band(points: Sequence[np.ndarray], lower: np.ndarray, shape: tuple[int, ...], voxel: float,
-                 block: int) -> np.ndarray:
-    """The grid cubes (a boolean array of ``shape``, indexed by a cube's lowest corner) in blocks
-    of ``block`` cubes a side that hold one of the ``points`` (chunks of (N, 3)) or touch such a
-    block: every cube within ``block * voxel`` of a point on each axis."""
-    blocks = tuple(math.ceil(n / block) for n in shape)
-    marked = np.zeros(blocks, dtype=bool)
+                 reach: int) -> np.ndarray:
+    """The grid cubes (a boolean array of ``shape``, indexed by a cube's lowest corner) within
+    ``reach`` cubes on each axis of a cube that holds one of the ``points`` (chunks of (N, 3))."""
+    marked = np.zeros(shape, dtype=np.uint8)
     for chunk in points:
         for start in range(0, len(chunk), _CHUNK):  # bounded temporaries: a long run stores millions
-            index = np.floor((chunk[start : start + _CHUNK] - lower) / (voxel * block)).astype(np.int64)
-            index = index[((index >= 0) & (index < blocks)).all(axis=1)]
-            marked[tuple(index.T)] = True
-    marked = binary_dilation(marked, structure=np.ones((3, 3, 3), dtype=bool))
-    cubes = marked.repeat(block, 0).repeat(block, 1).repeat(block, 2)
-    return cubes[: shape[0], : shape[1], : shape[2]]
+            index = np.floor((chunk[start : start + _CHUNK] - lower) / voxel).astype(np.int64)
+            index = index[((index >= 0) & (index < shape)).all(axis=1)]
+            marked[tuple(index.T)] = 1
+    for axis in range(3):  # a box of 2 reach + 1 cubes a side around each marked cube, one axis at a time
+        marked = maximum_filter1d(marked, 2 * reach + 1, axis=axis, mode="constant")
+    return marked.view(bool)
 
 
-def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_tolerance: float = 0.1) -> trimesh.Trimesh:
+def extract_mesh(source: MeshSource, voxel: float, device: torch.device, cull_tolerance: float = 0.1,
+                 band_distance: float = 0.05) -> trimesh.Trimesh:
     """Marching cubes of the SDF over the bounds, coloured by the colour decoder.
 
-    Faces with a vertex that no keyframe observed (outside every frustum, or far behind the
-    observed surface) are removed: the field is unconstrained there and its zero level set is
-    noise, not geometry. For the same reason the field is only queried in a band of cubes
-    within the culling tolerance (at least) of a point where a keyframe measured depth
-    (:func:`surface_band`): a 5.4 x 4.9 x 3.4 m room at 2 cm took 22 s dense on a CPU, 1.9 s
-    in the band, the same faces; what the band leaves out are zero crossings in free space
-    farther than that from any depth measurement (floaters).
+    Faces with a vertex that no keyframe observed (outside every frustum, or more than
+    ``cull_tolerance`` behind the observed surface) are removed: the field is unconstrained
+    there and its zero level set is noise, not geometry. For the same reason the field is only
+    queried in the cubes within ``band_distance`` (on each axis, at least one cube) of a point
+    where a keyframe measured depth (:func:`surface_band`; the SDF's truncation distance, the
+    reach of the losses that fit the surface to the depth): a zero crossing farther from every
+    measurement is a floater or an extrapolation (against Replica's mesh, leaving those out
+    made the accuracy 1.58 cm instead of 1.71, the completion the same). A 5.4 x 4.9 x 3.4 m
+    room at 2 cm took 21 s dense on a CPU, 2.3 s in 10-cm blocks around the depth, 1.3 s in
+    the truncation band.
     """
     field, bounds = source.field, source.bounds
     lower = bounds[:, 0]
     shape = grid_shape(bounds, voxel)
     cubes = None
     if source.cull_poses is not None:
-        block = band_block(voxel, cull_tolerance)
-        cubes = surface_band(observed_points(source, block * voxel), lower, shape, voxel, block)
+        cubes = surface_band(observed_points(source, voxel), lower, shape, voxel, band_reach(voxel, band_distance))
         corners = cubes.copy()  # a grid point is a corner of the cubes below it on each axis
         corners[1:] |= corners[:-1]
         corners[:, 1:] |= corners[:, :-1]

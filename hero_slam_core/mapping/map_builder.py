@@ -78,11 +78,12 @@ def initialise_map(
 
 
 def map_mesh(cfg: SlamConfig, source: MeshSource, device: torch.device, voxel: float | None = None):
-    """Slam's mesh: marching cubes at ``voxel`` (default ``output.mesh_voxel``), culled to what
-    the keyframes saw with a tolerance of twice the truncation (at least 5 cm). Needs no lock:
-    ``source`` is a copy (:meth:`MeshSource.capture`, taken under the lock)."""
+    """Slam's mesh: marching cubes at ``voxel`` (default ``output.mesh_voxel``) within the
+    truncation distance of the keyframes' depth, culled to what they saw with a tolerance of
+    twice the truncation (at least 5 cm). Needs no lock: ``source`` is a copy
+    (:meth:`MeshSource.capture`, taken under the lock)."""
     return extract_mesh(source, voxel or cfg.output.mesh_voxel, device,
-                        cull_tolerance=max(0.05, 2 * cfg.render.truncation))
+                        cull_tolerance=max(0.05, 2 * cfg.render.truncation), band_distance=cfg.render.truncation)
 
 
 class MapBuilder:
