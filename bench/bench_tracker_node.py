@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--watch-map", action="store_true", help="subscribe mesh and cloud (latched), as RViz does")
     parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="a node parameter (repeatable), e.g. --param 'config_files:=[threads1.yaml]'")
+    parser.add_argument("--node-env", action="append", default=[], metavar="NAME=VALUE",
+                        help="an environment variable of the node's process only (repeatable), e.g. a glibc tunable")
     args = parser.parse_args()
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
@@ -98,7 +100,8 @@ def main() -> None:
     tracker = subprocess.Popen(
         [sys.executable, "-m", f"hero_slam_ros.{args.node}", "--ros-args", "-p", "device:=cpu", "-p", f"qos:={args.qos}",
          "-p", "stats_period_s:=10.0",
-         *[arg for param in args.param for arg in ("-p", param)]], env=env)
+         *[arg for param in args.param for arg in ("-p", param)]],
+        env=dict(env, **dict(item.split("=", 1) for item in args.node_env)))
     rclpy.init()
     node = Node("bench_feeder")
     camera_qos = qos_profile_sensor_data if args.qos == "sensor_data" else 10
