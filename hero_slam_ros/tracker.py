@@ -725,12 +725,12 @@ class TrackerNode(WorkerNode):
     def _append_to_journal(self) -> None:
         """(track thread) Every ``trajectory_save_period_s``, append the poses tracked since the last
         time to ``trajectory_path``: a node that is killed (no shutdown) keeps its trajectory up to then."""
-        period, path = self.params["trajectory_save_period_s"], self.params["trajectory_path"]
+        period, path = self.params["trajectory_save_period_s"], self._trajectory_file()
         now = time.monotonic()
-        if period <= 0 or not path or now < self._journal_due:
+        if period <= 0 or path is None or now < self._journal_due:
             return
         self._journal_due = now + period
-        if self._journal is not None and self._journal.path != pathlib.Path(path):  # the parameter was changed
+        if self._journal is not None and self._journal.path != path:  # the parameter was changed
             self._keep_journal_as(None)
         if self._journal is None:
             self._journal = TumTrajectoryJournal(path)
@@ -816,8 +816,8 @@ class TrackerNode(WorkerNode):
                 self._shutdown_logger().error(f"finishing tracking failed: {exc}")
         if self._journal is not None:
             self._journal.close()  # replaced by the whole trajectory, or kept should that write fail
-        path = self.params["trajectory_path"]
-        if path and not self._write_trajectory(path, self._shutdown_logger()) and self._journal is not None:
+        path = self._trajectory_file()
+        if path is not None and not self._write_trajectory(path, self._shutdown_logger()) and self._journal is not None:
             self._shutdown_logger().warning(f"{path} keeps the {self._journal.rows} poses appended while tracking")
 
     def _save_ended_trajectory(self, why: str) -> None:
@@ -829,14 +829,19 @@ class TrackerNode(WorkerNode):
         if self._slam is None or not self._slam.frame_count:
             return
         self._segments += 1
-        if self.params["trajectory_path"]:
+        if self._trajectory_file() is not None:
             self.get_logger().info(f"the trajectory ends ({why}): keeping it as segment {self._segments}")
-            segment = segment_path(self.params["trajectory_path"], self._segments)
-            written = self._write_trajectory(str(segment), self.get_logger())
+            segment = segment_path(self._trajectory_file(), self._segments)
+            written = self._write_trajectory(segment, self.get_logger())
             if self._journal is not None:  # trajectory_path belongs to the next trajectory
                 self._keep_journal_as(None if written else segment)
         if self._on_trajectory_end is not None:
             self._on_trajectory_end(self._slam, why)
+
+    def _trajectory_file(self) -> pathlib.Path | None:
+        """``trajectory_path`` with ``~`` expanded (a ROS parameter reaches the node unexpanded), or None."""
+        path = self.params["trajectory_path"]
+        return pathlib.Path(path).expanduser() if path else None
 
     def _keep_journal_as(self, segment: pathlib.Path | None) -> None:
         """(track thread) Stop appending to trajectory_path: delete the file (``segment`` None: the
@@ -854,7 +859,7 @@ class TrackerNode(WorkerNode):
             return
         self.get_logger().warning(f"kept the {journal.rows} poses appended while tracking as {segment}")
 
-    def _write_trajectory(self, path: str, log) -> bool:
+    def _write_trajectory(self, path: pathlib.Path, log) -> bool:
         """The Slam's trajectory (since its last reset), BA-corrected, to ``path`` (TUM format);
         False when there was nothing to write or writing failed (logged)."""
         stamps, poses = self._slam.trajectory() if self._slam is not None else (np.zeros(0), np.zeros((0, 4, 4)))

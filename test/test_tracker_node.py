@@ -156,9 +156,10 @@ def position(msg) -> np.ndarray:
 # ----------------------------------------------------------------------------- tracking
 
 
-def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, tmp_path):
+def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
     trajectory = tmp_path / "out" / "trajectory.txt"
-    graph = graphs(trajectory_path=str(trajectory))
+    graph = graphs(trajectory_path="~/out/trajectory.txt")  # as a launch file or -p passes it: unexpanded
     graph.wait_matched(tuple(OUTPUTS))
     rng = np.random.default_rng(0)
     t0 = start_ns()
