@@ -18,6 +18,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
         (f"share/{PACKAGE}/config/profiles", sorted(glob("config/profiles/*.yaml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("hero_slam_ros/launch/*.launch.xml"))),
     ],
     install_requires=[
         "torch>=2.2",

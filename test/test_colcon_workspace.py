@@ -62,6 +62,8 @@ def test_install_layout_and_the_ament_index(workspace):
     assert (install / "share" / "ament_index" / "resource_index" / "packages" / "hero_slam_ros").is_file()
     assert {"tracker.yaml", "mapper.yaml", "slam.yaml", "tum.yaml", "cpu.yaml"} <= {p.name for p in
                                                                                    (share / "config").iterdir()}
+    launch = {p.name for p in (share / "launch").iterdir()}  # ros2 launch hero_slam_ros slam.launch.xml
+    assert launch == {"slam.launch.xml", "tracker_mapper.launch.xml", "replay.launch.xml"}, launch
     probe = in_workspace(workspace, "python -c 'from ament_index_python.packages import get_package_prefix; "
                          "import hero_slam_core.config as c; print(get_package_prefix(\"hero_slam_ros\")); "
                          "print(c.shipped_config_dir())'")
