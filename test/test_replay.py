@@ -10,6 +10,7 @@ import shutil
 import sys
 import time
 from collections import defaultdict
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph import values
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import MarkerArray
@@ -87,13 +89,28 @@ class Recorder:
         return [s for _, m in self.got["/diagnostics"] for s in m.status if s.name == name]
 
 
-def status_values(status) -> dict[str, str]:
-    return {kv.key: kv.value for kv in status.values}
-
-
 def ended(recorder: Recorder) -> bool:
     """The replay's status on how it ended has arrived."""
-    return any(status_values(s)["state"] in ("done", "failed") for s in recorder.statuses())
+    return any(values(s)["state"] in ("done", "failed") for s in recorder.statuses())
+
+
+@contextmanager
+def played_to_the_end(context, parameters: list[Parameter]):
+    """(replay node, /diagnostics recorder) once the replay has ended and said so."""
+    rclpy.init(context=context)
+    recorder = Recorder(context, {"/diagnostics": (DiagnosticArray, RELIABLE)})
+    replay = ReplayNode(context=context, parameter_overrides=parameters)
+    executor = SingleThreadedExecutor(context=context)
+    for node in (replay, recorder.node):
+        executor.add_node(node)
+    try:
+        spin_until(executor, replay.finished.is_set, "the end of the replay")
+        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+        yield replay, recorder
+    finally:
+        replay.destroy_node()
+        recorder.node.destroy_node()
+        executor.shutdown()
 
 
 def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, room):
@@ -134,14 +151,14 @@ def test_replays_in_time_order_with_the_bag_timing_qos_and_clock(context, bag, r
         # /diagnostics: once a second where it is in the 20 s bag, then once more how it ended.
         spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
         statuses = recorder.statuses()
-        playing = [s for s in statuses if status_values(s)["state"] == "playing"]
+        playing = [s for s in statuses if values(s)["state"] == "playing"]
         assert len(playing) >= 15 and all(s.hardware_id == str(bag) for s in statuses)
-        positions = [float(status_values(s)["position (s)"]) for s in playing]
+        positions = [float(values(s)["position (s)"]) for s in playing]
         assert positions == sorted(positions) and 0 <= positions[0] < 2 and 18 < positions[-1] <= 20
         on_time = [s for s in playing if level_of(s) == OK]
         assert len(on_time) >= 0.8 * len(playing)  # a message 100 ms late on a loaded machine is a WARN, rightly
         assert on_time[0].message.startswith("playing room at 1x: ") and on_time[0].message.endswith(" of 20.0 s")
-        last = status_values(statuses[-1])
+        last = values(statuses[-1])
         assert last["state"] == "done" and last["messages published"] == str(sum(replay.published.values()))
         assert last["duration (s)"] == "19.97" and last["passes completed"] == "1"
     finally:
@@ -210,28 +227,16 @@ def test_waits_for_a_subscriber_on_every_played_topic(context, bag, room):
 
 def test_messages_behind_the_bag_timing_are_warned_about(context, bag):
     """At 1000x the 20 s bag is due within 20 ms: its 2400 messages cannot all be on time."""
-    rclpy.init(context=context)
-    recorder = Recorder(context, {"/diagnostics": (DiagnosticArray, RELIABLE)})
-    replay = ReplayNode(context=context, parameter_overrides=[
-        Parameter("bag", value=str(bag)), Parameter("rate", value=1000.0), Parameter("late_warning_ms", value=20.0),
-        Parameter("diagnostics_period_s", value=0.05)])
-    executor = SingleThreadedExecutor(context=context)
-    for node in (replay, recorder.node):
-        executor.add_node(node)
-    try:
-        spin_until(executor, replay.finished.is_set, "the end of the bag")
-        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+    with played_to_the_end(context, [Parameter("bag", value=str(bag)), Parameter("rate", value=1000.0),
+                                     Parameter("late_warning_ms", value=20.0),
+                                     Parameter("diagnostics_period_s", value=0.05)]) as (replay, recorder):
         assert replay.counters["late"] > 0 and max(replay.lateness_ms) > 20
         assert "behind the bag's timing" in replay.last_warnings["late"] and "rate 1000" in replay.last_warnings["late"]
         behind = [s for s in recorder.statuses() if level_of(s) == WARN]
         assert behind and behind[-1].message.startswith("behind the bag's timing: ")
         assert "published over 20 ms late" in behind[-1].message
-        values = status_values(behind[-1])
-        assert float(values["late at most in the period (ms)"]) > 20 and int(values["messages late"]) > 0
-    finally:
-        replay.destroy_node()
-        recorder.node.destroy_node()
-        executor.shutdown()
+        figures = values(behind[-1])
+        assert float(figures["late at most in the period (ms)"]) > 20 and int(figures["messages late"]) > 0
 
 
 def test_a_bag_that_cannot_be_read_ends_the_replay_with_an_error_status(context, bag, tmp_path):
@@ -243,26 +248,14 @@ def test_a_bag_that_cannot_be_read_ends_the_replay_with_an_error_status(context,
     at = int(0.95 * len(data))
     data[at: at + 65536] = b"\xff" * 65536
     db.write_bytes(bytes(data))
-    rclpy.init(context=context)
-    recorder = Recorder(context, {"/diagnostics": (DiagnosticArray, RELIABLE)})
-    replay = ReplayNode(context=context, parameter_overrides=[Parameter("bag", value=str(corrupt)),
-                                                              Parameter("rate", value=100.0)])
-    executor = SingleThreadedExecutor(context=context)
-    for node in (replay, recorder.node):
-        executor.add_node(node)
-    try:
-        spin_until(executor, replay.finished.is_set, "the end of the replay")
-        spin_until(executor, lambda: ended(recorder), "the replay's last status", 5)
+    with played_to_the_end(context, [Parameter("bag", value=str(corrupt)),
+                                     Parameter("rate", value=100.0)]) as (replay, recorder):
         last = recorder.statuses()[-1]
-        assert level_of(last) == ERROR and status_values(last)["state"] == "failed"
-        assert 0 < float(status_values(last)["position (s)"]) < 20  # it played the part it could read
+        assert level_of(last) == ERROR and values(last)["state"] == "failed"
+        assert 0 < float(values(last)["position (s)"]) < 20  # it played the part it could read
         assert last.message.startswith(f"replay stopped: {corrupt}: reading failed: ")
         assert replay.last_warnings["bag"] == last.message
-    finally:
-        replay.destroy_node()
-        recorder.node.destroy_node()
-        executor.shutdown()
-        shutil.rmtree(corrupt)
+    shutil.rmtree(corrupt)
 
 
 def test_bad_replay_requests(context, bag, tmp_path, capsys):
