@@ -350,7 +350,7 @@ class MapperNode(WorkerNode):
             response.message = f"cannot save the {what}: the save_dir parameter is not set"
             return response
         builder = self._view()
-        path = Path(folder).expanduser() / (MESH_FILE if what == "mesh" else CLOUD_FILE)
+        path = self._claim(Path(folder).expanduser() / (MESH_FILE if what == "mesh" else CLOUD_FILE))
         try:
             if what == "mesh":
                 mesh = builder.mesh(self.params["voxel"] or None) if builder is not None else None
@@ -706,6 +706,7 @@ class MapperNode(WorkerNode):
         trajectory, mesh_path = folder / TRAJECTORY_FILE, folder / MESH_FILE
         if segment is not None:
             trajectory, mesh_path = segment_path(trajectory, segment), segment_path(mesh_path, segment)
+        trajectory, mesh_path = self._claim(trajectory), self._claim(mesh_path)
         try:
             write_tum_trajectory(trajectory, stamps, poses)
             info(f"{context}wrote {len(stamps)} keyframe poses (TUM format) to {trajectory}")

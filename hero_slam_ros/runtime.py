@@ -44,6 +44,18 @@ def segment_path(path: str | Path, segment: int) -> Path:
     return path.with_name(f"{path.stem}.segment{segment}{path.suffix}")
 
 
+def keep_aside(path: Path) -> Path:
+    """Rename the file at ``path`` next to it with its modification time in the name
+    (``mesh.ply`` -> ``mesh.20261223-171132.ply``, then ``-2``, ``-3`` ... on a clash); the new path."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(path.stat().st_mtime))
+    target, n = path.with_name(f"{path.stem}.{stamp}{path.suffix}"), 1
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{path.stem}.{stamp}-{n}{path.suffix}")
+    os.replace(path, target)
+    return target
+
+
 class WarningLog:
     """Counts warnings per kind and logs each kind at most once per period.
 
@@ -142,6 +154,8 @@ class WorkerNode(WarningsMixin, Node):
         self._stats_window = CounterWindow()  # the stats line's
         self._health_window = CounterWindow()  # /diagnostics'
         self._health_lock = threading.Lock()  # a worker may report too (the replay's last status)
+        self._claimed: set[Path] = set()  # the output files this node has written (_claim)
+        self._claim_lock = threading.Lock()
         try:
             self._setup()
         except BaseException:
@@ -154,6 +168,24 @@ class WorkerNode(WarningsMixin, Node):
 
     def _write_outputs(self) -> None:
         """What the node leaves behind on shutdown (after the worker stopped)."""
+
+    def _claim(self, path: str | Path) -> Path:
+        """``path`` (``~`` expanded), for an output this node is about to write: the first time,
+        a file an earlier run left there (the same save_dir or trajectory_path again) is renamed
+        aside with its modification time, so that a new run never replaces a map or trajectory."""
+        path = Path(path).expanduser()
+        with self._claim_lock:
+            if path in self._claimed:
+                return path
+            self._claimed.add(path)
+            if path.is_file():
+                try:
+                    kept = keep_aside(path)
+                except OSError as exc:
+                    self._shutdown_logger().error(f"cannot keep the earlier {path} aside ({exc}): it will be replaced")
+                else:
+                    self._shutdown_logger().warning(f"{path} is from an earlier run: kept as {kept.name}")
+        return path
 
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
         worker = threading.Thread(target=target, name=name, daemon=True)

@@ -733,7 +733,7 @@ class TrackerNode(WorkerNode):
         if self._journal is not None and self._journal.path != path:  # the parameter was changed
             self._keep_journal_as(None)
         if self._journal is None:
-            self._journal = TumTrajectoryJournal(path)
+            self._journal = TumTrajectoryJournal(self._claim(path))
         try:
             self._journal.append(*self._slam.trajectory(start=self._journal.rows))
         except (OSError, UserError) as exc:
@@ -867,7 +867,7 @@ class TrackerNode(WorkerNode):
             log.info(f"no tracked frames: {path} not written")
             return False
         try:
-            write_tum_trajectory(path, stamps, poses)
+            write_tum_trajectory(self._claim(path), stamps, poses)
         except (OSError, UserError) as exc:
             log.error(f"cannot write the trajectory to {path}: {exc}")
             return False

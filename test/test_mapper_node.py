@@ -7,6 +7,7 @@ is spun from the test thread; the node's mapping thread maps, its publishing thr
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -56,6 +57,7 @@ pytestmark = pytest.mark.usefixtures("ros_domain")  # env set before any rclpy.i
 ROOT = Path(__file__).resolve().parent.parent
 
 KEYFRAMES = (0, 5, 10)
+EARLIER = 1_700_000_000  # an earlier run's file time (2023-11-14)
 OUTPUTS = {"mesh": MarkerArray, "cloud": PointCloud2, "map_to_odom": TransformStamped}
 # Latched like the publishers, but a deeper history: a DELETEALL and the mesh after it both count.
 RECORDER_QOS = QoSProfile(depth=10, reliability=LATCHED_QOS.reliability, durability=LATCHED_QOS.durability)
@@ -146,6 +148,10 @@ def graphs(context, quick_yaml):
 
 def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room, tmp_path):
     save_dir = tmp_path / "map"
+    save_dir.mkdir()
+    for name in ("mesh.ply", "keyframe_trajectory.txt"):  # an earlier run's map, from 2023-11-14
+        (save_dir / name).write_text("earlier run")
+        os.utime(save_dir / name, (EARLIER, EARLIER))
     graph = graphs(save_dir=str(save_dir))
     graph.wait_matched()
     t0 = start_ns()
@@ -214,6 +220,12 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     assert len(read_mesh(save_dir / "mesh.ply").faces) > 100
     assert not (save_dir / "mesh.segment2.ply").exists()
     assert set(graph.mapper.warnings) <= {"no_sync"}, graph.mapper.last_warnings
+    # The earlier run's files were kept aside (by their time) before this run first wrote them.
+    earlier = time.strftime("%Y%m%d-%H%M%S", time.localtime(EARLIER))
+    assert {p.name for p in save_dir.iterdir()} == {
+        "mesh.ply", "cloud.ply", "keyframe_trajectory.txt", "mesh.segment1.ply", "keyframe_trajectory.segment1.txt",
+        f"mesh.{earlier}.ply", f"keyframe_trajectory.{earlier}.txt"}
+    assert (save_dir / f"mesh.{earlier}.ply").read_text() == "earlier run"
 
 
 def test_the_map_is_saved_while_it_changes_so_a_killed_mapper_keeps_it(graphs, room, tmp_path):

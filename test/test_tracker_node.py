@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -159,6 +160,9 @@ def position(msg) -> np.ndarray:
 def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path))
     trajectory = tmp_path / "out" / "trajectory.txt"
+    trajectory.parent.mkdir()
+    trajectory.write_text("earlier run")
+    os.utime(trajectory, (1_700_000_000, 1_700_000_000))
     graph = graphs(trajectory_path="~/out/trajectory.txt")  # as a launch file or -p passes it: unexpanded
     graph.wait_matched(tuple(OUTPUTS))
     rng = np.random.default_rng(0)
@@ -211,6 +215,9 @@ def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, 
     times, poses = read_tum_trajectory(trajectory)
     np.testing.assert_allclose(times, np.array(stamps) / 1e9, atol=1e-6)
     np.testing.assert_allclose(poses[:, :3, 3], [position(m) for m in got["pose"]], atol=1e-6)
+    # The earlier run's trajectory was kept aside (by its time) before this run's first write.
+    earlier = trajectory.with_name(f"trajectory.{time.strftime('%Y%m%d-%H%M%S', time.localtime(1_700_000_000))}.txt")
+    assert sorted(trajectory.parent.iterdir()) == sorted([trajectory, earlier]) and earlier.read_text() == "earlier run"
 
 
 def test_latency_from_the_image_stamp_covers_the_whole_path(graphs, room):
