@@ -225,22 +225,22 @@ class MapperNode(WorkerNode):
         if not shared:
             qos = qos_profile("reliable", p["queue_size"])
             self._inputs = {
-                "color": self.create_subscription(Image, "keyframe/color",
+                "color": self._subscription(Image, "keyframe/color",
                                                   lambda m: self._on_message("color", m), qos),
-                "depth": self.create_subscription(Image, "keyframe/depth",
+                "depth": self._subscription(Image, "keyframe/depth",
                                                   lambda m: self._on_message("depth", m), qos),
-                "camera_info": self.create_subscription(CameraInfo, "keyframe/camera_info",
+                "camera_info": self._subscription(CameraInfo, "keyframe/camera_info",
                                                         lambda m: self._on_message("camera_info", m), qos),
-                "pose": self.create_subscription(PoseStamped, "keyframe/pose",
+                "pose": self._subscription(PoseStamped, "keyframe/pose",
                                                  lambda m: self._on_message("pose", m), qos),
             }
             self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
             self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # The shared map's building is reported by the tracker's stats line.
         self._start_reports(0.0 if shared else p["stats_period_s"], p["diagnostics_period_s"])
-        self._mesh_pub = self.create_publisher(MarkerArray, "mesh", LATCHED_QOS)
-        self._cloud_pub = self.create_publisher(PointCloud2, "cloud", LATCHED_QOS)
-        self._map_to_odom_pub = self.create_publisher(TransformStamped, "map_to_odom", LATCHED_QOS)
+        self._mesh_pub = self._publisher(MarkerArray, "mesh", LATCHED_QOS)
+        self._cloud_pub = self._publisher(PointCloud2, "cloud", LATCHED_QOS)
+        self._map_to_odom_pub = self._publisher(TransformStamped, "map_to_odom", LATCHED_QOS)
 
         self.create_service(Trigger, "~/save_mesh", self._on_save_mesh)
         self.create_service(Trigger, "~/save_cloud", self._on_save_cloud)

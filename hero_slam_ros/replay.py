@@ -134,7 +134,7 @@ class ReplayNode(WorkerNode):
                     raise
                 skipped.append(f"{connection.topic} [{connection.msgtype}]")
                 continue
-            self._bag_publishers[connection.topic] = self.create_publisher(
+            self._bag_publishers[connection.topic] = self._publisher(
                 kind, connection.topic, recorded_qos(connection, force_reliable=p["qos"] == "reliable"))
         if skipped:  # e.g. /tf: tf2_msgs has no PyPI wheel
             self._warn("types", f"not playing {', '.join(skipped)}: their message packages are not installed")
@@ -144,7 +144,7 @@ class ReplayNode(WorkerNode):
         # rclcpp's ClockQoS (best effort, depth 1), what TimeSource subscribes with: a slow
         # subscriber can never make the player wait.
         clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-        self._clock_pub = self.create_publisher(Clock, "/clock", clock_qos) if p["clock"] else None
+        self._clock_pub = self._publisher(Clock, "/clock", clock_qos) if p["clock"] else None
         self.published: Counter[str] = Counter()
         self.counters: Counter[str] = Counter({"errors": 0, "late": 0})
         self.lateness_ms: deque[float] = deque(maxlen=LATENESS_KEPT)

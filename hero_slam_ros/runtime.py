@@ -4,6 +4,7 @@ periodic stats line's and /diagnostics' windows, the core's logging forwarded to
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import os
@@ -22,6 +23,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
@@ -34,6 +36,9 @@ from .diagnostics import (
     diagnostic_array,
     first_line,
 )
+from .parameters import ParameterError
+
+QOS_OVERRIDES = "qos_overrides."
 
 WARNING_PERIOD_S = 5.0  # a repeated warning of one kind is logged at most this often (all are counted)
 
@@ -187,6 +192,25 @@ class WorkerNode(WarningsMixin, Node):
                     self._shutdown_logger().warning(f"{path} is from an earlier run: kept as {kept.name}")
         return path
 
+    def _publisher(self, kind, topic: str, qos):
+        """A publisher whose history, depth and reliability ``qos_overrides.<topic>.publisher.<policy>``
+        parameters may change at startup, as in rclcpp nodes (``<topic>`` as resolved, remapped)."""
+        return self._with_qos_overrides(self.create_publisher, kind, topic, qos)
+
+    def _subscription(self, kind, topic: str, callback, qos):
+        """A subscription with ``qos_overrides.<topic>.subscription.<policy>`` parameters (see _publisher)."""
+        return self._with_qos_overrides(self.create_subscription, kind, topic, callback, qos)
+
+    def _with_qos_overrides(self, create, *args):
+        # rclpy writes the overrides into the profile it is given: a copy keeps shared constants intact.
+        *args, qos = args
+        try:
+            return create(*args, copy.copy(qos), qos_overriding_options=QoSOverridingOptions.with_default_policies())
+        except RuntimeError as exc:  # rclpy: "Unexpected QoS override for policy `reliability`: `x`"
+            if "QoS override" not in str(exc):
+                raise
+            raise ParameterError(f"{QOS_OVERRIDES}{self.resolve_topic_name(args[1])}", str(exc)) from None
+
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
         worker = threading.Thread(target=target, name=name, daemon=True)
         self._workers.append(worker)
@@ -203,7 +227,7 @@ class WorkerNode(WarningsMixin, Node):
         if stats_period_s > 0:
             self.create_timer(stats_period_s, self._log_stats, clock=steady)
         if diagnostics_period_s > 0:
-            self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+            self._diagnostics_pub = self._publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
             self.create_timer(diagnostics_period_s, lambda: self._guarded("diagnostics", self._publish_health),
                               clock=steady)
 
@@ -318,6 +342,19 @@ def honour_ctrl_c() -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+def check_qos_overrides(nodes: Sequence[Node]) -> None:
+    """A ``qos_overrides.`` parameter that no node of the process declared (no such topic: a typo,
+    or a remapped name) is an error, as an unknown parameter is, instead of being ignored."""
+    declared = {QOS_OVERRIDES + name for node in nodes for name in node.get_parameters_by_prefix(QOS_OVERRIDES[:-1])}
+    given = {name for node in nodes for name in getattr(node, "_parameter_overrides", {})
+             if name.startswith(QOS_OVERRIDES)}
+    unknown = sorted(given - declared)
+    if unknown:
+        topics = sorted({name[len(QOS_OVERRIDES):].rsplit(".", 2)[0] for name in declared})
+        raise ParameterError(unknown[0], f"no publisher or subscription of this process matches "
+                             f"{', '.join(unknown)} (its topics: {', '.join(topics)})")
+
+
 def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
               until: Callable[[], bool] | None = None, switch_interval_s: float | None = None) -> int:
     """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
@@ -353,6 +390,7 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
         try:
             executor = SingleThreadedExecutor()
             nodes = make_nodes()
+            check_qos_overrides(nodes)
             handler = RosLogHandler(nodes[0].get_logger())
             core_log.addHandler(handler)
             core_log.setLevel(logging.INFO)

@@ -288,24 +288,24 @@ class TrackerNode(WorkerNode):
 
         qos = qos_profile(p["qos"], p["queue_size"])
         self._inputs = {
-            "color": self.create_subscription(Image, "color/image", self._on_color, qos),
-            "depth": self.create_subscription(Image, "depth/image", self._on_depth, qos),
-            "camera_info": self.create_subscription(CameraInfo, "color/camera_info", self._on_camera_info, qos),
+            "color": self._subscription(Image, "color/image", self._on_color, qos),
+            "depth": self._subscription(Image, "depth/image", self._on_depth, qos),
+            "camera_info": self._subscription(CameraInfo, "color/camera_info", self._on_camera_info, qos),
         }
         self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
 
         def publisher(flag, kind, name, profile=OUTPUT_QOS):
-            return self.create_publisher(kind, name, profile) if p[flag] else None
+            return self._publisher(kind, name, profile) if p[flag] else None
 
         self._odometry_pub = publisher("publish_odometry", Odometry, "odometry")
         self._pose_pub = publisher("publish_pose", PoseStamped, "pose")
         self._transform_pub = publisher("publish_transform", TransformStamped, "transform")
         self._path_pub = publisher("publish_path", Path, "path", PATH_QOS)
         self._keyframe_pubs = {} if self._in_process_mapping else {
-            "color": self.create_publisher(Image, "keyframe/color", KEYFRAME_QOS),
-            "depth": self.create_publisher(Image, "keyframe/depth", KEYFRAME_QOS),
-            "camera_info": self.create_publisher(CameraInfo, "keyframe/camera_info", KEYFRAME_QOS),
-            "pose": self.create_publisher(PoseStamped, "keyframe/pose", KEYFRAME_QOS),
+            "color": self._publisher(Image, "keyframe/color", KEYFRAME_QOS),
+            "depth": self._publisher(Image, "keyframe/depth", KEYFRAME_QOS),
+            "camera_info": self._publisher(CameraInfo, "keyframe/camera_info", KEYFRAME_QOS),
+            "pose": self._publisher(PoseStamped, "keyframe/pose", KEYFRAME_QOS),
         }
 
         # Private services: the slam node runs a mapper with its own reset next to this one.

@@ -28,7 +28,7 @@ from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph import (
     DiagnosticsRecorder,
     NodeGraph,
@@ -49,6 +49,7 @@ from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
 from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
+from hero_slam_ros.runtime import check_qos_overrides
 from hero_slam_ros.status import status_lines
 from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, prepare_delay
 
@@ -620,8 +621,8 @@ def test_hero_slam_status_prints_the_statuses_and_exits_with_the_worst_level(gra
     assert nothing.returncode == 3 and "no status on /diagnostics within 0.5 s" in nothing.stdout, nothing.stdout
     graph = graphs(diagnostics_period_s=0.2, sync_warning_s=60.0)
 
-    def status(*extra):
-        process = subprocess.Popen([*command, "--wait", "3", *extra], cwd=ROOT, stdout=subprocess.PIPE,
+    def status(*extra):  # 6 s: discovering the tracker once took over 3 s in a full run on 2 cores
+        process = subprocess.Popen([*command, "--wait", "6", *extra], cwd=ROOT, stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, text=True)
         graph.spin_until(lambda: process.poll() is not None, "hero-slam status", timeout=60)
         return process.returncode, process.stdout.read()
@@ -717,6 +718,48 @@ def test_invalid_parameters_fail_at_startup_naming_the_parameter(context, name, 
     with pytest.raises(ParameterError) as error:
         TrackerNode(context=context, parameter_overrides=[Parameter(name, value=value)])
     assert str(error.value).startswith(f"parameter '{name}': ") and message in str(error.value), str(error.value)
+
+
+def test_qos_overrides_change_one_endpoint_and_unknown_or_bad_ones_fail(context, tmp_path):
+    """``qos_overrides.<topic>.<publisher|subscription>.<policy>`` as in rclcpp nodes: the one
+    endpoint changes, the others keep the shared defaults; a typo or a bad value is a startup error."""
+    rclpy.init(context=context)
+    node = TrackerNode(context=context, parameter_overrides=[
+        Parameter("device", value="cpu"),
+        Parameter("qos_overrides./odometry.publisher.reliability", value="best_effort"),
+        Parameter("qos_overrides./color/image.subscription.depth", value=2)])
+    try:
+        def qos(topic, endpoints):
+            (endpoint,) = [e for e in endpoints if e.topic_name == topic]
+            return endpoint.qos_profile
+        assert qos("/odometry", node.publishers).reliability == ReliabilityPolicy.BEST_EFFORT
+        assert qos("/pose", node.publishers).reliability == ReliabilityPolicy.RELIABLE  # the shared profile intact
+        assert qos("/color/image", node.subscriptions).depth == 2
+        assert qos("/depth/image", node.subscriptions).depth == 10  # queue_size
+        # What the graph sees: discovery carries the reliability (not the depth).
+        (odometry,) = node.get_publishers_info_by_topic("/odometry")
+        assert odometry.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+        check_qos_overrides([node])
+    finally:
+        node.destroy_node()
+    typo = TrackerNode(context=context, parameter_overrides=[
+        Parameter("device", value="cpu"), Parameter("qos_overrides./odometri.publisher.depth", value=1)])
+    try:
+        with pytest.raises(ParameterError, match=r"parameter 'qos_overrides./odometri.publisher.depth': no publisher "
+                           r"or subscription of this process matches .*its topics: .*/odometry"):
+            check_qos_overrides([typo])
+    finally:
+        typo.destroy_node()
+    with pytest.raises(ParameterError, match=r"parameter 'qos_overrides./odometry': Unexpected QoS override for "
+                       r"policy `reliability`: `sometimes`"):
+        TrackerNode(context=context, parameter_overrides=[
+            Parameter("device", value="cpu"), Parameter("qos_overrides./odometry.publisher.reliability",
+                                                        value="sometimes")])
+    bad = subprocess.run([sys.executable, "-m", "hero_slam_ros.tracker", "--ros-args", "-p", "device:=cpu",
+                          "-p", "qos_overrides./odometri.publisher.depth:=1"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, timeout=60)
+    assert bad.returncode == 2 and "no publisher or subscription of this process matches" in bad.stdout, bad.stdout
+    assert "Traceback" not in bad.stdout
 
 
 def test_core_configuration_errors_name_the_file(context, tmp_path):
