@@ -4,7 +4,9 @@ ros2cli (``ros2 topic echo``) and rqt_robot_monitor do not come as wheels, so a 
 had no way to look at /diagnostics. ``--once`` waits for every node's status, prints them and
 exits with the worst level as a monitoring plugin does (0 OK, 1 WARN, 2 ERROR, 3 nothing
 received: Nagios / Icinga convention), for scripts and container health checks; without it the
-statuses are printed as they arrive until Ctrl-C.
+statuses are printed as they arrive until Ctrl-C, and a node whose status stops arriving for
+``STALE_AFTER_S`` is reported STALE once (the node died, hangs, or its messages are lost), as
+diagnostic_aggregator marks it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from .diagnostics import (
 from .runtime import honour_ctrl_c
 
 NOTHING_RECEIVED = 3  # exit status of --once without any status (as a monitoring plugin's UNKNOWN)
+STALE_AFTER_S = 5.0  # diagnostic_aggregator's default timeout
+STALE = LEVEL_NAMES.index("STALE")
 
 
 def status_lines(status: DiagnosticStatus, with_values: bool = False) -> list[str]:
@@ -53,12 +57,23 @@ def run_status(once: bool, wait_s: float, with_values: bool, args: list[str] | N
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node(f"hero_slam_status_{os.getpid()}")
     newest: dict[str, DiagnosticStatus] = {}
+    seen: dict[str, float] = {}  # name -> monotonic time of its newest status
+    stale: set[str] = set()  # names reported STALE and silent since
 
     def on_array(msg: DiagnosticArray) -> None:
         for status in msg.status:
             newest[status.name] = status
+            seen[status.name] = time.monotonic()
+            stale.discard(status.name)
             if not once:
                 print("\n".join(status_lines(status, with_values)), flush=True)
+
+    def report_stale() -> None:
+        now = time.monotonic()
+        for name in sorted(n for n, t in seen.items() if now - t > STALE_AFTER_S and n not in stale):
+            stale.add(name)
+            print(f"{name}  {LEVEL_NAMES[STALE]}  no status for {now - seen[name]:.0f} s: the node stopped, "
+                  "hangs or its messages do not arrive", flush=True)
 
     node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_array, DIAGNOSTICS_QOS)
     executor = SingleThreadedExecutor()
@@ -70,6 +85,8 @@ def run_status(once: bool, wait_s: float, with_values: bool, args: list[str] | N
         end = time.monotonic() + wait_s if node.count_publishers(DIAGNOSTICS_TOPIC) else end
         while not once or time.monotonic() < end:
             executor.spin_once(timeout_sec=0.1)
+            if not once:
+                report_stale()
     except (KeyboardInterrupt, ExternalShutdownException):
         if not once:
             return 0

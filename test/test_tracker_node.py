@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -648,6 +649,15 @@ def test_hero_slam_status_prints_the_statuses_and_exits_with_the_worst_level(gra
     reader = threading.Thread(target=lambda: lines.extend(live.stdout), daemon=True)
     reader.start()
     graph.spin_until(lambda: sum("tracker: tracking  WARN  paused" in line for line in lines) >= 2, "live statuses")
+    # Nothing spins the tracker's timers for a while: its status stops, and is reported STALE once.
+    deadline = time.monotonic() + 15
+    while not any("  STALE  " in line for line in lines) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    stale = [line for line in lines if "  STALE  " in line]
+    assert stale and re.match(r"tracker: tracking  STALE  no status for [5-9] s: the node stopped", stale[0]), lines[-3:]
+    at = lines.index(stale[0])
+    graph.spin_until(lambda: any("WARN  paused" in line for line in lines[at:]), "the status again")
+    assert len([line for line in lines if "  STALE  " in line]) == 1
     live.send_signal(signal.SIGINT)
     graph.spin_until(lambda: live.poll() is not None, "hero-slam status to stop")
     assert live.returncode == 0 and not any("Traceback" in line for line in lines)
