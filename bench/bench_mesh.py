@@ -66,7 +66,9 @@ def main() -> None:
     band_s = time.perf_counter() - start
     start = time.perf_counter()
     dense = extract_mesh(replace(source, cull_poses=None), voxel, builder.device)  # every cube, no culling
-    seen = visible_mask(dense.vertices, source.cull_poses, source.cull_camera, source.cull_depths, tolerance)
+    seen_by = partial(visible_mask, poses=source.cull_poses, camera=source.cull_camera, depths=source.cull_depths,
+                      tolerance=tolerance)
+    seen = seen_by(dense.vertices)
     kept = dense.vertices[np.unique(dense.faces[seen[dense.faces].all(axis=1)])]
     dense_s = time.perf_counter() - start
 
@@ -83,8 +85,6 @@ def main() -> None:
     print(f"  band:  {band_s:6.1f} s  ({share:.1%} of the cubes queried), {len(band.vertices)} vertices")
     print(f"  dense: {dense_s:6.1f} s  (every cube, then culled),   {len(kept)} vertices")
     if args.reference:
-        seen_by = partial(visible_mask, poses=source.cull_poses, camera=source.cull_camera, depths=source.cull_depths,
-                          tolerance=tolerance)
         truth = read_mesh(args.reference)
         dense_kept = dense.submesh([np.nonzero(seen[dense.faces].all(axis=1))[0]], append=True)
         for name, mesh in (("band", band), ("dense", dense_kept)):

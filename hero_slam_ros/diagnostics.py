@@ -22,7 +22,8 @@ DIAGNOSTICS_TOPIC = "/diagnostics"  # absolute: where every monitor listens
 # diagnostic_updater's: reliable, volatile, a short history.
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
-OK, WARN, ERROR = (ord(level) for level in (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR))
+OK, WARN, ERROR, STALE = (ord(level) for level in (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
+                                                    DiagnosticStatus.STALE))
 LEVEL_NAMES = ("OK", "WARN", "ERROR", "STALE")  # by level
 
 DIAGNOSTICS_SPEC = Spec("diagnostics_period_s", 1.0, "publish the node's health (diagnostic_msgs/DiagnosticArray) "

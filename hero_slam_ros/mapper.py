@@ -226,13 +226,13 @@ class MapperNode(WorkerNode):
             qos = qos_profile("reliable", p["queue_size"])
             self._inputs = {
                 "color": self._subscription(Image, "keyframe/color",
-                                                  lambda m: self._on_message("color", m), qos),
+                                            lambda m: self._on_message("color", m), qos),
                 "depth": self._subscription(Image, "keyframe/depth",
-                                                  lambda m: self._on_message("depth", m), qos),
+                                            lambda m: self._on_message("depth", m), qos),
                 "camera_info": self._subscription(CameraInfo, "keyframe/camera_info",
-                                                        lambda m: self._on_message("camera_info", m), qos),
+                                                  lambda m: self._on_message("camera_info", m), qos),
                 "pose": self._subscription(PoseStamped, "keyframe/pose",
-                                                 lambda m: self._on_message("pose", m), qos),
+                                           lambda m: self._on_message("pose", m), qos),
             }
             self.topics = {key: sub.topic_name for key, sub in self._inputs.items()}
             self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))

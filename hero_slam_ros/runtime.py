@@ -199,17 +199,18 @@ class WorkerNode(WarningsMixin, Node):
 
     def _subscription(self, kind, topic: str, callback, qos):
         """A subscription with ``qos_overrides.<topic>.subscription.<policy>`` parameters (see _publisher)."""
-        return self._with_qos_overrides(self.create_subscription, kind, topic, callback, qos)
+        return self._with_qos_overrides(self.create_subscription, kind, topic, qos, callback)
 
-    def _with_qos_overrides(self, create, *args):
+    def _with_qos_overrides(self, create, kind, topic: str, qos, *callback):
+        """``create(kind, topic, [callback,] qos)`` with the override parameters."""
         # rclpy writes the overrides into the profile it is given: a copy keeps shared constants intact.
-        *args, qos = args
         try:
-            return create(*args, copy.copy(qos), qos_overriding_options=QoSOverridingOptions.with_default_policies())
+            return create(kind, topic, *callback, copy.copy(qos),
+                          qos_overriding_options=QoSOverridingOptions.with_default_policies())
         except RuntimeError as exc:  # rclpy: "Unexpected QoS override for policy `reliability`: `x`"
             if "QoS override" not in str(exc):
                 raise
-            raise ParameterError(f"{QOS_OVERRIDES}{self.resolve_topic_name(args[1])}", str(exc)) from None
+            raise ParameterError(f"{QOS_OVERRIDES}{self.resolve_topic_name(topic)}", str(exc)) from None
 
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
         worker = threading.Thread(target=target, name=name, daemon=True)

@@ -24,13 +24,13 @@ from .diagnostics import (
     DIAGNOSTICS_TOPIC,
     ERROR,
     LEVEL_NAMES,
+    STALE,
     level_of,
 )
 from .runtime import honour_ctrl_c
 
 NOTHING_RECEIVED = 3  # exit status of --once without any status (as a monitoring plugin's UNKNOWN)
 STALE_AFTER_S = 5.0  # diagnostic_aggregator's default timeout
-STALE = LEVEL_NAMES.index("STALE")
 
 
 def status_lines(status: DiagnosticStatus, with_values: bool = False) -> list[str]:

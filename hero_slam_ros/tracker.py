@@ -829,9 +829,10 @@ class TrackerNode(WorkerNode):
         if self._slam is None or not self._slam.frame_count:
             return
         self._segments += 1
-        if self._trajectory_file() is not None:
+        path = self._trajectory_file()
+        if path is not None:
             self.get_logger().info(f"the trajectory ends ({why}): keeping it as segment {self._segments}")
-            segment = segment_path(self._trajectory_file(), self._segments)
+            segment = segment_path(path, self._segments)
             written = self._write_trajectory(segment, self.get_logger())
             if self._journal is not None:  # trajectory_path belongs to the next trajectory
                 self._keep_journal_as(None if written else segment)
