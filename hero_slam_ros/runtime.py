@@ -207,10 +207,14 @@ class WorkerNode(WarningsMixin, Node):
         try:
             return create(kind, topic, *callback, copy.copy(qos),
                           qos_overriding_options=QoSOverridingOptions.with_default_policies())
-        except RuntimeError as exc:  # rclpy: "Unexpected QoS override for policy `reliability`: `x`"
-            if "QoS override" not in str(exc):
+        except RuntimeError as exc:  # "Unexpected QoS override for policy ...", or rcl refusing the QoS
+            prefix = f"{QOS_OVERRIDES}{self.resolve_topic_name(topic)}"
+            given = {name: p.value for name, p in getattr(self, "_parameter_overrides", {}).items()
+                     if name.startswith(f"{prefix}.")}
+            if not given:
                 raise
-            raise ParameterError(f"{QOS_OVERRIDES}{self.resolve_topic_name(topic)}", str(exc)) from None
+            overrides = ", ".join(f"{name} = {value!r}" for name, value in given.items())
+            raise ParameterError(prefix, f"{exc} (overridden: {overrides})") from None
 
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
         worker = threading.Thread(target=target, name=name, daemon=True)

@@ -765,6 +765,11 @@ def test_qos_overrides_change_one_endpoint_and_unknown_or_bad_ones_fail(context,
         TrackerNode(context=context, parameter_overrides=[
             Parameter("device", value="cpu"), Parameter("qos_overrides./odometry.publisher.reliability",
                                                         value="sometimes")])
+    # A value rclpy takes but rcl refuses (a negative depth) names the override too, not a traceback.
+    with pytest.raises(ParameterError, match=r"parameter 'qos_overrides./odometry': .*failed setting topic QoS.* "
+                       r"\(overridden: qos_overrides./odometry.publisher.depth = -3\)"):
+        TrackerNode(context=context, parameter_overrides=[
+            Parameter("device", value="cpu"), Parameter("qos_overrides./odometry.publisher.depth", value=-3)])
     bad = subprocess.run([sys.executable, "-m", "hero_slam_ros.tracker", "--ros-args", "-p", "device:=cpu",
                           "-p", "qos_overrides./odometri.publisher.depth:=1"], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True, timeout=60)
