@@ -12,8 +12,9 @@ alignment), FAILED (the paper's rule: ATE above 30 cm), frame states, and the
 median milliseconds per frame of tracking (front-end included) and of the whole ``process``
 call (mapping included). Open3D's ``compute_rgbd_odometry`` (bench/peer_open3d.py) runs on the
 same associated frames with the interpreter given by ``--peer-python`` (open3d need not be in
-this environment). ``--pairs`` adds the relative-pose error on the real frame pairs (and Open3D's, with
-``--peer-python``).
+this environment). ``--pairs`` adds the relative-pose error on the real frame pairs (with ``--peer-python`` also
+Open3D's, and a check of each pair's ground truth on the depth alone: Open3D's point-to-plane ICP
+and the depth residual left by the ground truth and by each estimate).
 """
 
 from __future__ import annotations
@@ -64,14 +65,13 @@ def run_profile(path: Path, interval: int, profile: str, max_frames: int | None)
 
 
 def run_peer(python: str, path: Path, interval: int, max_frames: int | None) -> dict | None:
-    command = [python, str(HERE / "peer_open3d.py"), str(path), "--interval", str(interval), "--json"]
+    args = [str(path), "--interval", str(interval), "--json"]
     if max_frames is not None:
-        command += ["--max-frames", str(max_frames * interval)]  # its cap counts frames before the interval
-    done = subprocess.run(command, capture_output=True, text=True)
-    if done.returncode != 0:
-        print(f"  open3d peer failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        args += ["--max-frames", str(max_frames * interval)]  # its cap counts frames before the interval
+    out = run_peer_script(python, *args)
+    if out is None:
         return None
-    row = json.loads(done.stdout.strip().splitlines()[-1])
+    row = json.loads(out.strip().splitlines()[-1])
     return {"ate_cm": row["ate_rmse_cm"], "failed": row["ate_rmse_cm"] > 30.0, "frames": row["frames"],
             "failures": row["failures"], "track_ms": row["ms_per_call_median"]}
 
@@ -83,39 +83,73 @@ def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return 100 * float(np.linalg.norm(error[:3, 3])), float(angle)
 
 
-def peer_relative_pose(python: str, ref, cur) -> np.ndarray | None:
-    """Open3D's pose of ``cur`` in ``ref``'s camera, from the same (undistorted) frames: written as
-    a two-frame TUM-format folder for bench/peer_open3d.py, whose chain starts at the identity."""
-    with tempfile.TemporaryDirectory() as folder:
-        root = Path(folder)
-        (root / "rgb").mkdir()
-        (root / "depth").mkdir()
-        for index, frame in enumerate((ref, cur)):
-            colour = np.clip(frame.color * 255 + 0.5, 0, 255).astype(np.uint8)
-            cv2.imwrite(str(root / "rgb" / f"{index}.png"), cv2.cvtColor(colour, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(root / "depth" / f"{index}.png"), np.clip(frame.depth * 5000 + 0.5, 0, 65535).astype(np.uint16))
-        for kind in ("rgb", "depth"):
-            (root / f"{kind}.txt").write_text("".join(f"{i}.0 {kind}/{i}.png\n" for i in range(2)))
-        camera = ref.camera
-        (root / "semireal_meta.json").write_text(json.dumps({"intrinsics": {
-            "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "w": camera.width,
-            "h": camera.height, "depth_scale": 5000.0}}))
-        done = subprocess.run([python, str(HERE / "peer_open3d.py"), folder, "--json", "--traj-out",
-                               str(root / "peer.txt")], capture_output=True, text=True)
-        if done.returncode != 0:
-            print(f"  open3d peer failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
-            return None
-        row = np.loadtxt(root / "peer.txt")[1]
+def write_pair_folder(root: Path, ref, cur) -> None:
+    """The two (undistorted) frames as a two-frame TUM-format folder for bench/peer_open3d.py."""
+    (root / "rgb").mkdir()
+    (root / "depth").mkdir()
+    for index, frame in enumerate((ref, cur)):
+        colour = np.clip(frame.color * 255 + 0.5, 0, 255).astype(np.uint8)
+        cv2.imwrite(str(root / "rgb" / f"{index}.png"), cv2.cvtColor(colour, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "depth" / f"{index}.png"), np.clip(frame.depth * 5000 + 0.5, 0, 65535).astype(np.uint16))
+    for kind in ("rgb", "depth"):
+        (root / f"{kind}.txt").write_text("".join(f"{i}.0 {kind}/{i}.png\n" for i in range(2)))
+    camera = ref.camera
+    (root / "semireal_meta.json").write_text(json.dumps({"intrinsics": {
+        "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "w": camera.width,
+        "h": camera.height, "depth_scale": 5000.0}}))
+
+
+def run_peer_script(python: str, *args: str) -> str | None:
+    """bench/peer_open3d.py's standard output, or None (its last error line printed)."""
+    done = subprocess.run([python, str(HERE / "peer_open3d.py"), *args], capture_output=True, text=True)
+    if done.returncode != 0:
+        print(f"  open3d peer failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        return None
+    return done.stdout
+
+
+def peer_relative_pose(python: str, folder: Path) -> np.ndarray | None:
+    """Open3D's odometry pose of the pair folder's second camera in its first (the chain starts at
+    the identity there: no ground truth in the folder)."""
+    if run_peer_script(python, str(folder), "--json", "--traj-out", str(folder / "peer.txt")) is None:
+        return None
+    row = np.loadtxt(folder / "peer.txt")[1]
     pose = np.eye(4)
     pose[:3, :3] = Rotation.from_quat(row[4:8]).as_matrix()
     pose[:3, 3] = row[1:4]
     return pose
 
 
+def peer_depth_check(python: str, folder: Path, judge: dict[str, np.ndarray]) -> dict | None:
+    """Open3D's depth-only ICP of the pair and the depth residual left by each pose in ``judge``."""
+    (folder / "judge.json").write_text(json.dumps({name: pose.tolist() for name, pose in judge.items()}))
+    out = run_peer_script(python, str(folder), "--icp", "--judge", str(folder / "judge.json"))
+    return None if out is None else json.loads(out)
+
+
+def image_shifts(ref, cur) -> tuple[float, float]:
+    """How far (pixels) the second frame's grey level and its depth image moved from the first's, by
+    phase correlation (depth holes filled with the median depth): in one RGB-D frame pair both move
+    alike, unless colour and depth were not captured at the same instants."""
+    def grey(frame):
+        return cv2.cvtColor(frame.color.astype(np.float32), cv2.COLOR_RGB2GRAY)
+
+    def depth(frame):
+        filled = frame.depth.astype(np.float32).copy()
+        filled[filled <= 0] = np.median(filled[filled > 0])
+        return filled
+
+    shifts = [cv2.phaseCorrelate(image(ref), image(cur))[0] for image in (grey, depth)]
+    return tuple(float(np.hypot(*shift)) for shift in shifts)
+
+
 def relative_pose_errors(profiles: list[str], peer_python: str | None = None) -> dict:
     """Relative-pose error (cm, degrees) of each profile on the real pairs (first frame at ground
-    truth); with a peer interpreter also Open3D's, and how far each profile's pose is from Open3D's
-    (two independent estimates that agree, and both miss the ground truth, question the ground truth)."""
+    truth); with a peer interpreter also Open3D's odometry, how far each profile's pose is from
+    Open3D's (two independent estimates that agree, and both miss the ground truth, question the
+    ground truth), and a check of the ground truth on the depth alone: Open3D's point-to-plane
+    ICP, and the depth residual each pose leaves (ground truth, ICP, odometry, profiles). Always:
+    how far the colour and the depth images moved between the two frames."""
     sys.path.insert(0, str(HERE.parent / "test"))
     from realpairs import PAIR_IDS, load_pair
 
@@ -123,23 +157,38 @@ def relative_pose_errors(profiles: list[str], peer_python: str | None = None) ->
     for pair_id in PAIR_IDS:
         ref, cur = load_pair(pair_id)
         truth = np.linalg.inv(ref.gt_pose) @ cur.gt_pose
-        peer = peer_relative_pose(peer_python, ref, cur) if peer_python else None
-        if peer is not None:
-            out[f"open3d/{pair_id}"] = pose_difference(truth, peer)
-            print(f"  pair {pair_id:12s} {'open3d':15s} {out[f'open3d/{pair_id}'][0]:6.2f} cm "
-                  f"{out[f'open3d/{pair_id}'][1]:5.2f} deg", flush=True)
-        for profile in profiles:
-            cfg = build_config("tum", [], None, False, profile=profile)
-            slam = Slam(cfg, ref.camera)
-            slam.process(ref, initial_pose=ref.gt_pose)
-            pose = np.linalg.inv(ref.gt_pose) @ slam.process(cur).pose
-            out[f"{profile}/{pair_id}"] = pose_difference(truth, pose)
-            line = f"  pair {pair_id:12s} {profile:15s} {out[f'{profile}/{pair_id}'][0]:6.2f} cm " \
-                   f"{out[f'{profile}/{pair_id}'][1]:5.2f} deg"
+        out[f"image-shift/{pair_id}"] = shifts = image_shifts(ref, cur)
+        print(f"  pair {pair_id:12s} image shift: colour {shifts[0]:.2f} px, depth {shifts[1]:.2f} px", flush=True)
+        with tempfile.TemporaryDirectory() as name:
+            folder = Path(name)
+            write_pair_folder(folder, ref, cur)
+            peer = peer_relative_pose(peer_python, folder) if peer_python else None
             if peer is not None:
-                out[f"{profile}-vs-open3d/{pair_id}"] = pose_difference(peer, pose)
-                line += " (%.2f cm, %.2f deg from open3d's)" % out[f"{profile}-vs-open3d/{pair_id}"]
-            print(line, flush=True)
+                out[f"open3d/{pair_id}"] = pose_difference(truth, peer)
+                print(f"  pair {pair_id:12s} {'open3d':15s} {out[f'open3d/{pair_id}'][0]:6.2f} cm "
+                      f"{out[f'open3d/{pair_id}'][1]:5.2f} deg", flush=True)
+            judge = {"ground truth": truth, **({"open3d": peer} if peer is not None else {})}
+            for profile in profiles:
+                cfg = build_config("tum", [], None, False, profile=profile)
+                slam = Slam(cfg, ref.camera)
+                slam.process(ref, initial_pose=ref.gt_pose)
+                pose = judge[profile] = np.linalg.inv(ref.gt_pose) @ slam.process(cur).pose
+                out[f"{profile}/{pair_id}"] = pose_difference(truth, pose)
+                line = f"  pair {pair_id:12s} {profile:15s} {out[f'{profile}/{pair_id}'][0]:6.2f} cm " \
+                       f"{out[f'{profile}/{pair_id}'][1]:5.2f} deg"
+                if peer is not None:
+                    out[f"{profile}-vs-open3d/{pair_id}"] = pose_difference(peer, pose)
+                    line += " (%.2f cm, %.2f deg from open3d's)" % out[f"{profile}-vs-open3d/{pair_id}"]
+                print(line, flush=True)
+            check = peer_depth_check(peer_python, folder, judge) if peer_python else None
+        if check is not None:
+            icp = np.asarray(check["icp"])
+            out[f"depth-icp/{pair_id}"] = pose_difference(truth, icp)
+            out[f"depth-residual/{pair_id}"] = check["residuals"]
+            print(f"  pair {pair_id:12s} {'depth ICP':15s} {out[f'depth-icp/{pair_id}'][0]:6.2f} cm "
+                  f"{out[f'depth-icp/{pair_id}'][1]:5.2f} deg (open3d point-to-plane, depth only)", flush=True)
+            print(f"  pair {pair_id:12s} depth residual, median mm (share within 2 cm): " + ", ".join(
+                f"{name} {r['median_mm']:.2f} ({r['fitting']:.3f})" for name, r in check["residuals"].items()), flush=True)
     return out
 
 

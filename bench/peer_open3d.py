@@ -1,6 +1,7 @@
 """Peer baseline: Open3D frame-to-frame RGB-D odometry on a TUM-format sequence.
 
     python bench/peer_open3d.py SEQUENCE_DIR [--interval 5] [--max-frames N] [--traj-out FILE]
+    python bench/peer_open3d.py PAIR_DIR --icp [--judge POSES.json]
 
 Why this exists: when someone wants camera tracking from an RGB-D stream and does not want a
 neural SLAM system, the tool they would otherwise pick is Open3D's
@@ -26,6 +27,13 @@ Conventions:
   * the chain starts at the ground-truth pose interpolated at the first frame's timestamp (identity
     if the sequence has no ground truth); a call that returns ``success=False`` contributes an
     identity relative motion and is counted as a failure.
+
+``--icp`` is a ground-truth check for two-frame folders (the real pairs): Open3D's point-to-plane
+ICP aligns the second frame's depth to the first's -- geometry alone, so neither colour nor
+the timing between the colour and depth cameras enters -- and reports the point-to-plane residual of
+the depth at its own pose and at each pose in ``--judge`` (name -> pose of camera 2 in camera 1,
+e.g. the ground truth and the trackers' estimates): the pose that leaves the larger residual
+explains the depth worse.
 
 Needs open3d (``pip install open3d``); its Linux wheel links libusb-1.0 (Debian: ``libusb-1.0-0``).
 """
@@ -292,6 +300,54 @@ def open3d_odometry(sequence_dir: str, interval: int = 1, max_frames: int | None
     return out + (failures,) if return_failures else out
 
 
+ICP_VOXEL = 0.005  # m: both clouds thinned to one point per 5-mm voxel
+ICP_STAGES = (0.05, 0.02)  # m: correspondence distances, coarse then fine
+JUDGE_DISTANCE = 0.05  # m: correspondences the residual is taken over
+INLIER_DISTANCE = 0.02  # m: a point this close to the other surface fits it
+
+
+def open3d_depth_icp(sequence_dir: str, depth_trunc: float = DEFAULT_DEPTH_TRUNC,
+                     judge: dict[str, np.ndarray] | None = None) -> dict:
+    """Point-to-plane ICP of the second associated frame's depth onto the first's, from the
+    identity: the pose of camera 2 in camera 1 (``icp``), and for it and each pose in ``judge``
+    the median point-to-plane distance (mm) of the points with a neighbour within JUDGE_DISTANCE
+    and the share of all points within INLIER_DISTANCE of the other surface."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    (fx, fy, cx, cy), w, h, depth_scale = sequence_camera(sequence_dir)
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx, cy)
+    frames = associated_frames(sequence_dir)[:2]
+    if len(frames) < 2:
+        raise ValueError("--icp needs two associated RGB-D frames in %s" % sequence_dir)
+    clouds = []
+    for _, _, depth_path in frames:
+        cloud = o3d.geometry.PointCloud.create_from_depth_image(
+            o3d.io.read_image(depth_path), intrinsic, depth_scale=depth_scale, depth_trunc=depth_trunc)
+        cloud = cloud.voxel_down_sample(ICP_VOXEL)
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.03, max_nn=30))
+        clouds.append(cloud)
+    target, source = clouds  # camera 2's points into camera 1: T is camera 2's pose in camera 1
+    pose = np.identity(4)
+    for distance in ICP_STAGES:
+        pose = reg.registration_icp(source, target, distance, pose,
+                                    reg.TransformationEstimationPointToPlane()).transformation
+    normals = np.asarray(target.normals)
+    target_points, source_points = np.asarray(target.points), np.asarray(source.points)
+
+    def residual(candidate: np.ndarray) -> dict:
+        # The median over (nearly) every point: a mean over the points that fit would favour a pose
+        # that fits fewer of them.
+        pairs = np.asarray(reg.evaluate_registration(source, target, JUDGE_DISTANCE, candidate).correspondence_set)
+        moved = source_points[pairs[:, 0]] @ candidate[:3, :3].T + candidate[:3, 3]
+        along = np.abs(((moved - target_points[pairs[:, 1]]) * normals[pairs[:, 1]]).sum(axis=1))
+        return {"median_mm": round(1000.0 * float(np.median(along)), 3),
+                "fitting": round(float(np.mean(along <= INLIER_DISTANCE) * len(pairs) / len(source_points)), 4)}
+
+    poses = {"icp": np.asarray(pose), **(judge or {})}
+    return {"icp": np.asarray(pose).tolist(), "residuals": {name: residual(np.asarray(p)) for name, p in poses.items()}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sequence", help="TUM-format sequence folder (rgb.txt, depth.txt, groundtruth.txt)")
@@ -301,7 +357,18 @@ def main() -> None:
     parser.add_argument("--traj-out", default=None, help="write the estimated trajectory in TUM format")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of text")
     parser.add_argument("-v", "--verbose", action="store_true", help="progress every 50 frames on stderr")
+    parser.add_argument("--icp", action="store_true", help="depth-only point-to-plane ICP of the first two frames "
+                        "instead of odometry (prints JSON)")
+    parser.add_argument("--judge", default=None, help="with --icp: JSON file {name: 4x4 pose of camera 2 in "
+                        "camera 1} whose depth residuals are reported too")
     a = parser.parse_args()
+    if a.icp:
+        judge = None
+        if a.judge:
+            with open(a.judge) as f:
+                judge = {name: np.asarray(pose, dtype=float) for name, pose in json.load(f).items()}
+        print(json.dumps(open3d_depth_icp(a.sequence, a.depth_trunc, judge)))
+        return
 
     t, poses, ms, failures = open3d_odometry(a.sequence, a.interval, a.max_frames, depth_trunc=a.depth_trunc,
                                              return_failures=True, verbose=a.verbose)
