@@ -165,14 +165,24 @@ class MapperNode(WorkerNode):
     worker_join_s = 60.0
 
     def __init__(self, shared_map: Callable[[], MapView | None] | None = None,
-                 on_reset: Callable[[], None] | None = None, sibling_parameters: Sequence[str] = (), **kwargs):
-        """``sibling_parameters``: names another node of the process declares (see TrackerNode)."""
+                 on_reset: Callable[[], None] | None = None, shared_camera: Callable[[], str] | None = None,
+                 sibling_parameters: Sequence[str] = (), **kwargs):
+        """``shared_camera``: the frame id of the camera the shared map's frames come from (the
+        tracker's hardware id); ``sibling_parameters``: names another node of the process declares
+        (see TrackerNode)."""
         if (shared_map is None) != (on_reset is None):
             raise ValueError("shared_map and on_reset go together")
         self._shared_map = shared_map
         self._on_shared_reset = on_reset
+        self._shared_camera = shared_camera
         self._sibling_parameters = tuple(sibling_parameters)
+        self._keyframe_camera = ""
         super().__init__(**kwargs)
+
+    @property
+    def hardware_id(self) -> str:
+        """/diagnostics: the camera the keyframes come from (of a shared map: ``shared_camera()``)."""
+        return self._shared_camera() if self._shared_camera is not None else self._keyframe_camera
 
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
@@ -541,7 +551,7 @@ class MapperNode(WorkerNode):
             return False
         frame, pose = decoded
         self._newest_input = (frame.timestamp, item.stamp)
-        self.hardware_id = item.color.header.frame_id  # /diagnostics: the camera the keyframes come from
+        self._keyframe_camera = item.color.header.frame_id
         try:
             adjusted = self.builder.add_keyframe(frame, pose)
         except ValueError as exc:

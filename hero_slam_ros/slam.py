@@ -52,6 +52,7 @@ class SlamNodes:
                                    parameter_overrides=tracker_overrides or [], **kwargs)
         try:
             self.mapper = MapperNode(shared_map=lambda: self.tracker.slam, on_reset=self.tracker.request_reset,
+                                     shared_camera=lambda: self.tracker.hardware_id,
                                      sibling_parameters=TRACKER_PARAMETERS,
                                      parameter_overrides=mapper_overrides or [], **kwargs)
         except BaseException:

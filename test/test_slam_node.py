@@ -187,9 +187,11 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
     status = diagnostics["mapper: mapping"].wait_for(lambda s: values(s)["keyframes in the map"] == "3", "the map")
     assert (level_of(status), status.message) == (0, "publishing the tracker's map of 3 keyframes"), status.message
     assert int(values(status)["meshes published"]) >= 1 and values(status)["age of the published mesh s"] != "-"
+    mapper_camera = status.hardware_id
     status = diagnostics["tracker: tracking"].wait_for(lambda s: values(s)["frames tracked"] == str(N_FRAMES + 1),
                                                        "every frame tracked")
     assert values(status)["state"] == "ok" and values(status)["profile"] == "hybrid" and values(status)["keyframes"] == "3"
+    assert status.hardware_id and mapper_camera == status.hardware_id  # the shared map's camera: the tracker's
     assert level_of(status) == 0 or status.message.startswith("no synchronised frame"), status.message  # input ended
     truth_mesh = trimesh.load(room.mesh_path, process=False)
     truth_mesh.apply_transform(first)  # the tracker's odom frame is frame 0's camera
