@@ -3,6 +3,7 @@
 
     python bench/bench_tracker_node.py SEQUENCE_DIR [--seconds 60] [--rate 30] [--jitter-ms 0]
                                        [--node tracker|slam] [--warmup 5]
+                                       [--with-mapper [--mapper-nice N]]
 
 A feeder publishes a TUM-format sequence's 640x480 frames at ``--rate`` Hz (played forwards,
 then backwards, and so on: the camera never teleports, so long runs stay trackable), stamped
@@ -16,6 +17,9 @@ memory every 5 s (flat = no unbounded queue), and what the node said on /diagnos
 stamps (unsynchronised cameras; the synchroniser then waits for the next colour frame).
 ``--watch-map`` subscribes the ``mesh`` and ``cloud`` topics as RViz does (the slam executable
 then extracts and publishes them, which costs it CPU) and reports how often each arrived.
+``--with-mapper`` runs the mapper node beside the tracker as a third process, mapping the
+tracker's keyframes (the tracker_mapper launch file's pair on one machine), at niceness
+``--mapper-nice``; the report adds how many keyframes its saved map holds.
 """
 
 from __future__ import annotations
@@ -79,6 +83,10 @@ def main() -> None:
                         help="a node parameter (repeatable), e.g. --param 'config_files:=[threads1.yaml]'")
     parser.add_argument("--node-env", action="append", default=[], metavar="NAME=VALUE",
                         help="an environment variable of the node's process only (repeatable), e.g. a glibc tunable")
+    parser.add_argument("--with-mapper", action="store_true",
+                        help="also run the mapper node as its own process on the tracker's keyframes (the "
+                        "tracker_mapper launch file's pair); --watch-map then watches its outputs")
+    parser.add_argument("--mapper-nice", type=int, default=0, help="with --with-mapper: the mapper's niceness")
     args = parser.parse_args()
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
@@ -102,6 +110,11 @@ def main() -> None:
          "-p", "stats_period_s:=10.0",
          *[arg for param in args.param for arg in ("-p", param)]],
         env=dict(env, **dict(item.split("=", 1) for item in args.node_env)))
+    mapper, map_folder = None, Path(tempfile.mkdtemp(prefix="bench_tracker_map_"))
+    if args.with_mapper:
+        mapper = subprocess.Popen(
+            [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu", "-p", "stats_period_s:=10.0",
+             "-p", f"save_dir:={map_folder}"], env=env, preexec_fn=lambda: os.nice(args.mapper_nice))
     rclpy.init()
     node = Node("bench_feeder")
     camera_qos = qos_profile_sensor_data if args.qos == "sensor_data" else 10
@@ -175,6 +188,12 @@ def main() -> None:
         print(f"  {line}")
     tracker.send_signal(2)
     tracker.wait(timeout=30)
+    if mapper is not None:
+        mapper.send_signal(2)
+        mapper.wait(timeout=120)
+        saved = map_folder / "keyframe_trajectory.txt"
+        mapped = len(saved.read_text().splitlines()) if saved.exists() else 0
+        print(f"  mapper (niceness {args.mapper_nice}): {mapped} keyframes in its saved map")
     node.destroy_node()
     rclpy.shutdown()
 

@@ -74,7 +74,13 @@ from .parameters import (
     core_specs,
     qos_profile,
 )
-from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes, segment_path
+from .runtime import (
+    WARNING_PERIOD_S,
+    WorkerNode,
+    lower_cpu_priority,
+    run_nodes,
+    segment_path,
+)
 
 NODE_NAME = "mapper"
 MAX_MARKER_VERTICES = 60000  # RViz copes with TRIANGLE_LIST markers of this size
@@ -95,6 +101,12 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+# On a 2-core machine beside the tracker (bench_tracker_node.py --with-mapper, 60 s at 30 Hz): at
+# niceness 10 the tracker kept 22-23 Hz and 69-79 ms latency against 12-15 Hz and 128-164 ms at 0,
+# the mapper mapping 30-31 keyframes instead of 42-50; on an idle CPU niceness changes nothing.
+MAPPER_NICENESS = 10
+
+
 def _not_empty(value: str) -> str | None:
     return None if value else "must not be empty"
 
@@ -105,6 +117,8 @@ MAP_BUILDING_SPECS: list[Spec] = [s for s in core_specs("feature_metric") if s.n
     Spec("max_backlog", 10, "keyframes waiting for the mapper; beyond it the oldest is dropped with a warning",
          minimum=1, maximum=10000),
     Spec("ba_every", 1, "keyframes per bundle adjustment (1 = after every keyframe)", minimum=1, maximum=1000),
+    Spec("niceness", MAPPER_NICENESS, "CPU niceness the mapper process runs at, at least (0-19; 0 = as started): "
+         "where it shares the CPU with the tracker, the odometry comes first", minimum=0, maximum=19),
     Spec("sync_warning_s", 5.0, "warn, naming the missing topics, when a keyframe stays incomplete this long (s)",
          read_only=False, minimum=0.01, maximum=3600.0),
     Spec("stats_period_s", 10.0, "log the keyframes mapped, their wait and mapping time and what was published "
@@ -734,7 +748,15 @@ class MapperNode(WorkerNode):
 
 def main(args: list[str] | None = None) -> int:
     """``ros2 run hero_slam_ros mapper`` / ``python -m hero_slam_ros.mapper``; returns the exit status."""
-    return run_nodes(lambda: [MapperNode()], NODE_NAME, args)
+    def nodes() -> list[MapperNode]:
+        node = MapperNode()
+        niceness = node.params["niceness"]
+        if lower_cpu_priority(niceness):  # the whole process: this executable's, not a host's of the class
+            node.get_logger().info(f"running at CPU niceness {niceness} (parameter niceness): a tracker on "
+                                   "the same CPU comes first")
+        return [node]
+
+    return run_nodes(nodes, NODE_NAME, args)
 
 
 if __name__ == "__main__":

@@ -324,6 +324,23 @@ class RosLogHandler(logging.Handler):
             self.logger.info(text)
 
 
+def lower_cpu_priority(niceness: int) -> bool:
+    """Raise every thread of this process to at least ``niceness`` (never lower: that needs
+    privileges); whether any changed. On Linux niceness belongs to each thread (DDS and the
+    workers already run) and a new thread inherits its creator's."""
+    tasks = Path("/proc/self/task")
+    threads = [int(t) for t in os.listdir(tasks)] if tasks.is_dir() else [0]  # 0: the process elsewhere
+    changed = False
+    for thread in threads:
+        try:
+            if os.getpriority(os.PRIO_PROCESS, thread) < niceness:
+                os.setpriority(os.PRIO_PROCESS, thread, niceness)
+                changed = True
+        except ProcessLookupError:  # a thread that ended meanwhile
+            continue
+    return changed
+
+
 FASTDDS_PROFILE = "fastdds_large_images.xml"
 
 

@@ -10,6 +10,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import rclpy
 import yaml
@@ -135,8 +136,10 @@ def start_ns() -> int:
     return (time.time_ns() // 1_000_000_000) * 1_000_000_000 + 123_456_789
 
 
-def interrupt_when_ready(process: subprocess.Popen, ready: str, limit_s: float = 90.0) -> tuple[list[str], str]:
-    """Read ``process``'s output until a line contains ``ready`` (or it ends), then Ctrl-C it.
+def interrupt_when_ready(process: subprocess.Popen, ready: str, limit_s: float = 90.0,
+                         before: Callable[[], None] | None = None) -> tuple[list[str], str]:
+    """Read ``process``'s output until a line contains ``ready`` (or it ends), call ``before``
+    (a look at the running process), then Ctrl-C it.
 
     Returns the lines up to the ready one and the whole output. A process still running after
     ``limit_s`` is killed, so a hung node cannot hang the suite.
@@ -149,6 +152,8 @@ def interrupt_when_ready(process: subprocess.Popen, ready: str, limit_s: float =
             lines.append(line)
             if ready in line:
                 break
+        if before is not None:
+            before()
         process.send_signal(signal.SIGINT)
         rest, _ = process.communicate(timeout=30)
         return lines, "".join(lines) + rest

@@ -507,6 +507,28 @@ def test_module_entry_point_exits_cleanly(tmp_path):
     assert list(tmp_path.iterdir()) == []  # no keyframes: nothing to save
 
 
+def thread_niceness(pid: int) -> list[int]:
+    """The niceness of each thread of process ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
+    stats = [(task / "stat").read_text() for task in Path(f"/proc/{pid}/task").iterdir()]
+    return [int(stat.rsplit(")", 1)[1].split()[16]) for stat in stats]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="per-thread niceness is read from Linux's /proc")
+def test_the_executable_runs_every_thread_at_the_niceness_parameter(graphs):
+    """The mapper process gives way to a tracker on the same CPU: all its threads (DDS's, the
+    workers', the main one) at the niceness parameter; a MapperNode built in a host process (the
+    tests') leaves that process's threads alone."""
+    host = set(thread_niceness(os.getpid()))
+    graphs(niceness=12)  # in-process: the parameter is the executable's
+    assert set(thread_niceness(os.getpid())) == host
+    command = [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu", "-p", "niceness:=7"]
+    mapper = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen: list[int] = []
+    _, out = interrupt_when_ready(mapper, "running at CPU niceness 7", before=lambda: seen.extend(thread_niceness(mapper.pid)))
+    assert mapper.returncode == 0 and "Traceback" not in out, out
+    assert len(seen) >= 4 and set(seen) == {7}, seen  # rclpy's and DDS's threads, the mapping and publishing ones
+
+
 def test_maps_the_keyframes_of_a_tracker_node(context, tmp_path):
     """tracker -> keyframe/* -> mapper in one graph: the topics, encodings and stamps fit together."""
     root = generate_sequence(tmp_path / "room", n_frames=6, width=160, height=120, seed=0)
