@@ -86,7 +86,8 @@ def main() -> None:
     parser.add_argument("--with-mapper", action="store_true",
                         help="also run the mapper node as its own process on the tracker's keyframes (the "
                         "tracker_mapper launch file's pair); --watch-map then watches its outputs")
-    parser.add_argument("--mapper-nice", type=int, default=0, help="with --with-mapper: the mapper's niceness")
+    parser.add_argument("--mapper-nice", type=int, default=10, help="with --with-mapper: the mapper's niceness "
+                        "parameter (0: as started)")
     args = parser.parse_args()
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
@@ -114,7 +115,7 @@ def main() -> None:
     if args.with_mapper:
         mapper = subprocess.Popen(
             [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu", "-p", "stats_period_s:=10.0",
-             "-p", f"save_dir:={map_folder}"], env=env, preexec_fn=lambda: os.nice(args.mapper_nice))
+             "-p", f"save_dir:={map_folder}", "-p", f"niceness:={args.mapper_nice}"], env=env)
     rclpy.init()
     node = Node("bench_feeder")
     camera_qos = qos_profile_sensor_data if args.qos == "sensor_data" else 10
