@@ -1,5 +1,6 @@
 <launch>
-  <!-- The tracker (feature_metric: no field, live rate on a CPU) and the mapper as two processes,
+  <!-- The tracker (feature_metric: no field, live rate on a CPU) and the mapper as two processes
+       (the mapper lowers its CPU priority to its niceness parameter, 10, so the odometry comes first),
        the keyframes passed on the keyframe/... topics:
          ros2 launch hero_slam_ros tracker_mapper.launch.xml color:=... depth:=... camera_info:=...
        The map (mesh.ply, keyframe_trajectory.txt) is saved into save_dir every 60 s and on
