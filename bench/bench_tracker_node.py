@@ -15,8 +15,9 @@ frames the tracker dropped (input frames without odometry), and the tracker proc
 memory every 5 s (flat = no unbounded queue), and what the node said on /diagnostics meanwhile
 (statuses per level, the commonest problems). ``--jitter-ms`` offsets depth stamps from colour
 stamps (unsynchronised cameras; the synchroniser then waits for the next colour frame).
-``--watch-map`` subscribes the ``mesh`` and ``cloud`` topics as RViz does (the slam executable
-then extracts and publishes them, which costs it CPU) and reports how often each arrived.
+``--watch-map`` subscribes the ``mesh`` and ``cloud`` topics from a process of its own, as RViz
+does (the slam executable or the mapper then extracts and publishes them, which costs it CPU),
+and reports how often each arrived.
 ``--with-mapper`` runs the mapper node beside the tracker as a third process, mapping the
 tracker's keyframes (the tracker_mapper launch file's pair on one machine), at niceness
 ``--mapper-nice``; the report adds how many keyframes its saved map holds.
@@ -25,6 +26,7 @@ tracker's keyframes (the tracker_mapper launch file's pair on one machine), at n
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -36,7 +38,7 @@ import numpy as np
 import rclpy
 from diagnostics_tally import DiagnosticsTally
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -65,6 +67,32 @@ def resident_mb(pid: int) -> float:
     return float("nan")
 
 
+def watch_map(out: Path, seconds: float) -> None:
+    """(a process of its own, as RViz is) Record when ``mesh`` and ``cloud`` arrive (monotonic
+    clock, shared by the processes of one machine) for ``seconds``; write them to ``out`` as JSON.
+    In the feeder's process, deserialising a 100k-face MarkerArray held its executor for about
+    1.5 s: no frames were sent meanwhile and the odometry waited, which the bench measured as
+    the tracker's latency."""
+    rclpy.init()
+    node = Node("bench_map_watcher")
+    arrivals: dict[str, list[float]] = {"mesh": [], "cloud": []}
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    for name, kind in (("mesh", MarkerArray), ("cloud", PointCloud2)):
+        node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    end = time.monotonic() + seconds
+    try:
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):  # the bench's Ctrl-C: its run is over
+        pass
+    finally:
+        out.write_text(json.dumps(arrivals))
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sequence", type=Path)
@@ -86,9 +114,13 @@ def main() -> None:
     parser.add_argument("--with-mapper", action="store_true",
                         help="also run the mapper node as its own process on the tracker's keyframes (the "
                         "tracker_mapper launch file's pair); --watch-map then watches its outputs")
+    parser.add_argument("--watch-only", type=Path, default=None, help=argparse.SUPPRESS)  # the map watcher's process
     parser.add_argument("--mapper-nice", type=int, default=10, help="with --with-mapper: the mapper's niceness "
                         "parameter (0: as started)")
     args = parser.parse_args()
+    if args.watch_only is not None:
+        watch_map(args.watch_only, args.seconds)
+        return
 
     sequence = open_dataset("tum", args.sequence, end=args.frames)
     frames = [sequence[i] for i in range(len(sequence))]
@@ -125,11 +157,10 @@ def main() -> None:
     received: list[float] = []
     node.create_subscription(Odometry, "odometry", lambda msg: (
         latencies.append(time.time_ns() - stamp_to_ns(msg.header.stamp)), received.append(time.monotonic())), 50)
-    arrivals: dict[str, list[float]] = {"mesh": [], "cloud": []}
+    watcher, watched = None, map_folder / "arrivals.json"
     if args.watch_map:
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        for name, kind in (("mesh", MarkerArray), ("cloud", PointCloud2)):
-            node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched)
+        watcher = subprocess.Popen([sys.executable, __file__, str(args.sequence), "--watch-only", str(watched),
+                                    "--seconds", str(args.warmup + args.seconds + 60)], env=env)
     measuring = [False]
     diagnostics = DiagnosticsTally(node, lambda: measuring[0])
     executor = SingleThreadedExecutor()
@@ -178,8 +209,10 @@ def main() -> None:
     if len(lat):
         print(f"  latency stamp -> odometry: median {np.median(lat):.1f} ms, p90 {np.percentile(lat, 90):.1f} ms, "
               f"max {lat.max():.1f} ms")
-    if args.watch_map:
-        for name, times in arrivals.items():
+    if watcher is not None:
+        watcher.send_signal(2)
+        watcher.wait(timeout=30)
+        for name, times in json.loads(watched.read_text()).items():
             times = [t for t in times if t >= warmup_end]
             every = f", every {np.median(np.diff(times)):.1f} s (median)" if len(times) > 1 else ""
             print(f"  {name}: {len(times)} received{every}")
