@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -38,7 +39,7 @@ import numpy as np
 import rclpy
 from diagnostics_tally import DiagnosticsTally
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -46,6 +47,7 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_profile_sensor_data,
 )
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
@@ -73,7 +75,9 @@ def watch_map(out: Path, seconds: float) -> None:
     In the feeder's process, deserialising a 100k-face MarkerArray held its executor for about
     1.5 s: no frames were sent meanwhile and the odometry waited, which the bench measured as
     the tracker's latency."""
-    rclpy.init()
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(True))  # the bench's Ctrl-C: its run is over
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)  # (rclpy's own would end a take midway)
     node = Node("bench_map_watcher")
     arrivals: dict[str, list[float]] = {"mesh": [], "cloud": []}
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -82,15 +86,11 @@ def watch_map(out: Path, seconds: float) -> None:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     end = time.monotonic() + seconds
-    try:
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):  # the bench's Ctrl-C: its run is over
-        pass
-    finally:
-        out.write_text(json.dumps(arrivals))
-        node.destroy_node()
-        rclpy.try_shutdown()
+    while not stop and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.1)
+    out.write_text(json.dumps(arrivals))
+    node.destroy_node()
+    rclpy.shutdown()
 
 
 def main() -> None:
