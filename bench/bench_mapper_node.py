@@ -23,6 +23,7 @@ import argparse
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -40,7 +41,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-from visualization_msgs.msg import MarkerArray
+from visualization_msgs.msg import Marker, MarkerArray
 
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.geometry import backproject
@@ -84,9 +85,29 @@ def mesh_quality(mesh: trimesh.Trimesh, reference: np.ndarray) -> str:
             f"{100 * COMPLETION_THRESHOLD:.0f} cm")
 
 
+def mesh_message_stamp(raw: bytes) -> int | None:
+    """The map's stamp (ns) in a serialised MarkerArray, read from its first marker's header
+    without deserialising the array (a 100k-face one takes Python 3.5 s, which would stall this
+    process and count in the mesh's age; RViz decodes it in C++); None for an empty or a
+    DELETEALL-only array (a reset carries no map). Plain CDR: alignment counts from after the
+    4-byte encapsulation header."""
+    count, sec, nanosec, frame_id_length = struct.unpack_from("<IiII", raw, 4)
+    if count == 0:
+        return None
+    offset = 20 + frame_id_length  # past frame_id's characters and NUL
+    offset += -(offset - 4) % 4
+    (ns_length,) = struct.unpack_from("<I", raw, offset)
+    offset += 4 + ns_length
+    offset += -(offset - 4) % 4
+    _, _, action = struct.unpack_from("<iii", raw, offset)
+    if count == 1 and action == Marker.DELETEALL:
+        return None
+    return sec * 1_000_000_000 + nanosec
+
+
 def output_stamp(name: str, msg) -> int | None:
-    if name == "mesh":  # a DELETEALL-only array (reset) carries no map
-        return stamp_to_ns(msg.markers[-1].header.stamp) if msg.markers and msg.markers[-1].action == 0 else None
+    if name == "mesh":  # raw bytes (see mesh_message_stamp)
+        return mesh_message_stamp(msg)
     return stamp_to_ns(msg.header.stamp)
 
 
@@ -136,7 +157,7 @@ def main() -> None:
             arrivals[name].append((time.monotonic(), time.time_ns() - stamp))
 
     for name, kind in OUTPUTS.items():
-        node.create_subscription(kind, name, lambda msg, name=name: record(name, msg), latched)
+        node.create_subscription(kind, name, lambda msg, name=name: record(name, msg), latched, raw=name == "mesh")
     warmup_end = end = float("inf")  # set when the stream starts
     diagnostics = DiagnosticsTally(node, lambda: warmup_end <= time.monotonic() < end)
     executor = SingleThreadedExecutor()

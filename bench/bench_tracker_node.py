@@ -74,7 +74,7 @@ def watch_map(out: Path, seconds: float) -> None:
     clock, shared by the processes of one machine) for ``seconds``; write them to ``out`` as JSON.
     In the feeder's process, deserialising a 100k-face MarkerArray held its executor for about
     1.5 s: no frames were sent meanwhile and the odometry waited, which the bench measured as
-    the tracker's latency."""
+    the tracker's latency; here the messages stay raw, so the watcher costs the CPU little."""
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(True))  # the bench's Ctrl-C: its run is over
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)  # (rclpy's own would end a take midway)
@@ -82,7 +82,9 @@ def watch_map(out: Path, seconds: float) -> None:
     arrivals: dict[str, list[float]] = {"mesh": [], "cloud": []}
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     for name, kind in (("mesh", MarkerArray), ("cloud", PointCloud2)):
-        node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched)
+        # Raw bytes: Python takes seconds to decode a 100k-face MarkerArray, RViz (C++) does not.
+        node.create_subscription(kind, name, lambda msg, name=name: arrivals[name].append(time.monotonic()), latched,
+                                 raw=True)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     end = time.monotonic() + seconds
