@@ -52,6 +52,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from hero_slam_core.datasets import open_dataset
+from hero_slam_core.io import read_tum_trajectory
 from hero_slam_ros.conversions import (
     camera_info,
     depth_image,
@@ -228,7 +229,7 @@ def main() -> None:
         mapper.send_signal(2)
         mapper.wait(timeout=120)
         saved = map_folder / "keyframe_trajectory.txt"
-        mapped = len(saved.read_text().splitlines()) if saved.exists() else 0
+        mapped = len(read_tum_trajectory(saved)[0]) if saved.exists() else 0  # (its header line is no keyframe)
         print(f"  mapper (niceness {args.mapper_nice}): {mapped} keyframes in its saved map")
     node.destroy_node()
     rclpy.shutdown()

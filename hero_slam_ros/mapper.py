@@ -103,7 +103,7 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
 
 # On a 2-core machine beside the tracker (bench_tracker_node.py --with-mapper, 60 s at 30 Hz): at
 # niceness 10 the tracker kept 22-24 Hz and 65-79 ms latency against 12-16 Hz and 127-164 ms at 0,
-# the mapper mapping 30-31 keyframes instead of 42-52; on an idle CPU niceness changes nothing.
+# the mapper mapping 29-30 keyframes instead of 41-51; on an idle CPU niceness changes nothing.
 MAPPER_NICENESS = 10
 
 
