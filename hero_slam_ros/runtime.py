@@ -209,8 +209,7 @@ class WorkerNode(WarningsMixin, Node):
                           qos_overriding_options=QoSOverridingOptions.with_default_policies())
         except RuntimeError as exc:  # "Unexpected QoS override for policy ...", or rcl refusing the QoS
             prefix = f"{QOS_OVERRIDES}{self.resolve_topic_name(topic)}"
-            given = {name: p.value for name, p in getattr(self, "_parameter_overrides", {}).items()
-                     if name.startswith(f"{prefix}.")}
+            given = given_qos_overrides(self, f"{prefix}.")
             if not given:
                 raise
             overrides = ", ".join(f"{name} = {value!r}" for name, value in given.items())
@@ -367,12 +366,17 @@ def honour_ctrl_c() -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+def given_qos_overrides(node: Node, prefix: str = QOS_OVERRIDES) -> dict:
+    """The ``qos_overrides.`` values the node was started with (``--ros-args -p``, a params file)
+    whose names start with ``prefix``: rclpy keeps them, declared or not, in ``_parameter_overrides``."""
+    return {name: p.value for name, p in getattr(node, "_parameter_overrides", {}).items() if name.startswith(prefix)}
+
+
 def check_qos_overrides(nodes: Sequence[Node]) -> None:
     """A ``qos_overrides.`` parameter that no node of the process declared (no such topic: a typo,
     or a remapped name) is an error, as an unknown parameter is, instead of being ignored."""
     declared = {QOS_OVERRIDES + name for node in nodes for name in node.get_parameters_by_prefix(QOS_OVERRIDES[:-1])}
-    given = {name for node in nodes for name in getattr(node, "_parameter_overrides", {})
-             if name.startswith(QOS_OVERRIDES)}
+    given = {name for node in nodes for name in given_qos_overrides(node)}
     unknown = sorted(given - declared)
     if unknown:
         topics = sorted({name[len(QOS_OVERRIDES):].rsplit(".", 2)[0] for name in declared})
