@@ -167,7 +167,8 @@ class NodeParameters:
         except InvalidParameterTypeException:
             override = self._override(spec.name)
             raise ParameterError(
-                spec.name, f"must be a {spec.type_name}, got {override!r}{_hint(spec, override)}"
+                spec.name, f"must be {'an' if spec.type_name == 'integer' else 'a'} {spec.type_name}, got {override!r}"
+                f"{_hint(spec, override)}"
             ) from None
         except InvalidParameterValueException:
             raise ParameterError(spec.name, f"{self._override(spec.name)!r} {_range_text(spec)}") from None
