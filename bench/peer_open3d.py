@@ -366,7 +366,12 @@ def main() -> None:
         judge = None
         if a.judge:
             with open(a.judge) as f:
-                judge = {name: np.asarray(pose, dtype=float) for name, pose in json.load(f).items()}
+                judge = {}
+                for name, pose in json.load(f).items():
+                    try:
+                        judge[name] = np.asarray(pose, dtype=float).reshape(4, 4)
+                    except ValueError:
+                        parser.error(f"--judge {a.judge}: {name!r} is not a 4x4 pose")
         print(json.dumps(open3d_depth_icp(a.sequence, a.depth_trunc, judge)))
         return
 
