@@ -278,9 +278,7 @@ class WorkerNode(WarningsMixin, Node):
         if self._closed:
             return
         self._closed = True
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
+        self._request_stop()
         for worker in self._workers:
             worker.join(timeout=self.worker_join_s)
             if worker.is_alive():
@@ -288,6 +286,12 @@ class WorkerNode(WarningsMixin, Node):
                     f"the {self.worker_role} thread {worker.name} did not stop within {self.worker_join_s:g} s")
                 return
         self._write_outputs()
+
+    def _request_stop(self) -> None:
+        """Ask the worker threads to return (a subclass whose workers wait elsewhere extends it)."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
 
     def _shutdown_logger(self):
         # After the context is shut down (SIGTERM), the node's logger would also try /rosout and

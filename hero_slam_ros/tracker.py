@@ -6,21 +6,16 @@ objects become messages; the parameters become a core configuration (:mod:`.para
 
 Threads. One executor thread runs every callback: the image, depth and camera_info callbacks
 only check stamps and feed the core's :class:`~hero_slam_core.sync.ApproximateTimeSynchronizer`
-(not thread-safe, hence one thread per node), and the services and timers are as short. Two
-worker threads own the ``Slam``: a prepare thread decodes, checks and undistorts a frame and
-runs ``Slam.prepare`` (device copy, keypoints), and a track thread runs ``Slam.process`` and
-publishes, so the next frame is prepared while this one is tracked (OpenCV and torch release
-the GIL) and a callback never waits for either. The queues between them are bounded: with
-``drop_backlog`` each holds one frame, the newest replacing a waiting one (live cameras),
-except that where tracking takes many times longer than preparing (the slam executable on a
-CPU) one frame is prepared per tracked frame, just in time (:func:`prepare_delay`); without,
-``max_backlog`` frames wait in order for the prepare thread, the oldest dropped with a warning
-on overflow (bag replay: slow the bag down when that warning shows), and one prepared frame for
-the track thread.
+(not thread-safe, hence one thread per node), and the services and timers are as short. A
+:class:`~hero_slam_core.live_pipeline.LivePipeline` owns the Slam on two worker threads: its
+prepare stage decodes, checks and undistorts a frame and runs ``Slam.prepare``, its track stage
+runs ``Slam.process`` and publishes; with ``drop_backlog`` the newest frame replaces a waiting
+one (live cameras), without it ``max_backlog`` frames wait in order (bag replay: slow the bag
+down when the overflow warning shows).
 
-Frames are decoded in the prepare thread, so frames dropped before it cost nothing; a reset
-(service, time jump) bumps a generation number and both threads forget everything older than
-it; the track thread resets the Slam. New camera_info starts a new Slam (a new trajectory).
+Frames are decoded in the prepare stage, so frames dropped before it cost nothing; a reset
+(service, time jump) makes both stages forget every waiting frame, and the track stage resets
+the Slam. New camera_info starts a new Slam (a new trajectory).
 Every output carries the colour image's header stamp as received (exact nanoseconds); the
 node clock (``use_sim_time`` honoured) is only used to judge whether an input is stale.
 """
@@ -30,7 +25,6 @@ from __future__ import annotations
 import math
 import os
 import pathlib
-import statistics
 import sys
 import time
 from collections import Counter, deque
@@ -49,7 +43,7 @@ from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import TumTrajectoryJournal, write_tum_trajectory
-from hero_slam_core.parallel import run_inline_on_this_thread
+from hero_slam_core.live_pipeline import LivePipeline
 from hero_slam_core.slam import STATES, FrameResult, PreparedFrame, Slam, warm_up_torch
 from hero_slam_core.sync import ApproximateTimeSynchronizer
 
@@ -84,8 +78,6 @@ from .runtime import WARNING_PERIOD_S, WorkerNode, run_nodes, segment_path
 NODE_NAME = "tracker"
 TRUSTED_STATES = ("init", "ok", "weak")  # states whose pose goes to pose / transform / path
 _WATCHDOG_PERIOD_S = 0.25
-# Tracking that takes more than this many prepare times is scheduled just in time (prepare_delay).
-_LONG_TRACK_PREPARES = 4.0
 _NS = 1_000_000_000
 COUNTERS = (
     "color", "depth", "camera_info", "synced", "processed", "keyframes", "resets", "errors", "invalid",
@@ -99,40 +91,6 @@ OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=R
 PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 KEYFRAME_QOS = OUTPUT_QOS  # the mapper must not miss a keyframe: reliable, depth 10
-
-
-def prepare_delay(now: float, tracking_since: float | None, track_s: Sequence[float], prepare_s: Sequence[float],
-                  slot_full: bool) -> float | None:
-    """Seconds until the prepare thread should prepare the newest waiting frame (None: until the
-    track thread takes or finishes a frame), for the live (``drop_backlog``) regime.
-
-    Where tracking takes at most a few prepare times (feature_metric: 2-3) every frame is
-    prepared at once, a newer one replacing a prepared frame that waits: the pipeline keeps
-    latency down. Where it takes many (the slam executable on a CPU: hundreds of ms against
-    15-40), preparing every frame throws most of that work away on the cores that tracking and
-    mapping need, so one frame is prepared per tracked frame, just in time: from the current
-    frame's start + a short track time - a long prepare time. While the track thread is busy
-    with no track time measured yet (the first frame's map fit), nothing is prepared.
-    """
-    if tracking_since is None:
-        return 0.0  # the track thread is idle: it wants a frame now
-    if not track_s or not prepare_s:
-        return None
-    track_q1, track_median, _ = _quartiles(track_s)
-    _, prepare_median, prepare_q3 = _quartiles(prepare_s)
-    if track_median <= _LONG_TRACK_PREPARES * prepare_median:
-        return 0.0
-    if slot_full:
-        return None
-    return max(0.0, tracking_since + track_q1 - prepare_q3 - now)
-
-
-def _quartiles(values: Sequence[float]) -> list[float]:
-    """25th, 50th and 75th percentiles (numpy's linear interpolation), in pure Python: the
-    prepare thread asks on every new frame, and numpy's per-call overhead is GIL time the track
-    thread waits for."""
-    values = list(values)
-    return statistics.quantiles(values, n=4, method="inclusive") if len(values) > 1 else values * 3
 
 
 def tracker_specs(profile: str) -> list[Spec]:
@@ -184,9 +142,8 @@ TRACKER_SPECS = tracker_specs("feature_metric")
 
 @dataclass
 class _Input:
-    """One synchronised frame waiting for the worker (undecoded: dropped frames cost nothing)."""
+    """One synchronised frame waiting for the prepare stage (undecoded: dropped frames cost nothing)."""
 
-    generation: int
     color: Image
     depth: Image
     camera: PinholeCamera  # raw camera of the matched camera_info (with its distortion)
@@ -195,7 +152,7 @@ class _Input:
 
 @dataclass
 class _Prepared:
-    """A decoded frame after Slam.prepare, waiting for the track thread."""
+    """A decoded frame after Slam.prepare, waiting for the track stage."""
 
     input: _Input
     slam: Slam
@@ -228,7 +185,7 @@ class TrackerNode(WorkerNode):
         node): the Slam maps in a background thread and keyframes stay in the process (no
         keyframe/* topics). ``sibling_parameters``: names another node of the process declares
         (a ``-p`` override reaches every node of a process). ``on_trajectory_end(slam, why)``:
-        called in the track thread before a reset or a new camera discards the Slam's
+        called in the track stage before a reset or a new camera discards the Slam's
         trajectory and map (the slam node's mapper saves that map)."""
         self._on_trajectory_end = on_trajectory_end
         self._specs = tracker_specs(profile)
@@ -260,22 +217,19 @@ class TrackerNode(WorkerNode):
         self._last_rejection = ""  # why the newest invalid frame was dropped
         self._paused = False
 
-        # Hand-off to the worker.
-        self._pending: deque[_Input] = deque()
-        self._generation = 0
-
-        # Worker-thread state: prepare thread, then track thread (see _prepare_loop).
+        # The worker stages (only the track stage calls process / reset / finish on a Slam; the
+        # prepare stage creates one per camera, and the track stage switches to it, finishing the
+        # old one, with the first frame prepared for it).
+        self._pipeline: LivePipeline[_Input, _Prepared, FrameResult] = LivePipeline(
+            self._prepare, self._track, self._deliver, self._apply_reset, newest_only=p["drop_backlog"],
+            max_backlog=p["max_backlog"], guard=self._guarded, counters=self.counters)
+        # Prepare-stage state.
         self._preparing_slam: Slam | None = None
         self._raw_camera: PinholeCamera | None = None
         self._maps = None
         self._frame_index = 0
-        self._prepared: deque[_Prepared] = deque()  # at most one (guarded by _cond)
-        # Recent stage durations (s) and when the track thread took its current frame (monotonic
-        # s, None while idle), for prepare_delay (guarded by _cond).
-        self._stage_s = {"prepare": deque(maxlen=32), "track": deque(maxlen=32)}
-        self._tracking_since: float | None = None
+        # Track-stage state.
         self._slam: Slam | None = None
-        self._applied_generation = 0
         self._segments = 0  # trajectories ended by a reset or a new camera, written as segments
         self._journal: TumTrajectoryJournal | None = None  # trajectory_path while tracking (_append_to_journal)
         self._journal_due = 0.0  # monotonic s
@@ -318,8 +272,7 @@ class TrackerNode(WorkerNode):
         self._start_reports(p["stats_period_s"], p["diagnostics_period_s"])
 
         warm_up_torch(self.cfg)
-        self._start_worker(self._prepare_loop, "hero-slam-prepare")
-        self._start_worker(self._track_loop, "hero-slam-tracker")
+        self._pipeline.start(self._start_worker)
         outputs = [name for name, pub in (("odometry", self._odometry_pub), ("pose", self._pose_pub),
                                           ("transform", self._transform_pub), ("path", self._path_pub)) if pub]
         self.get_logger().info(
@@ -383,19 +336,7 @@ class TrackerNode(WorkerNode):
         if self._paused:
             self.counters["dropped_paused"] += 1
             return
-        item = _Input(self._generation, items["color"], items["depth"], items["camera_info"], time.monotonic())
-        dropped, overflow = 0, False
-        with self._cond:
-            if self.params["drop_backlog"]:
-                dropped = len(self._pending)
-                self._pending.clear()
-            elif len(self._pending) >= self.params["max_backlog"]:
-                self._pending.popleft()
-                dropped, overflow = 1, True
-            self._pending.append(item)
-            self._cond.notify_all()
-        self.counters["dropped_busy"] += dropped
-        if overflow:
+        if self._pipeline.submit(_Input(items["color"], items["depth"], items["camera_info"], time.monotonic())):
             self._warn("backlog", f"the tracker is behind by max_backlog = {self.params['max_backlog']} frames: "
                        "dropped the oldest; play the input slower (ros2 bag play --rate) or raise max_backlog")
 
@@ -412,14 +353,12 @@ class TrackerNode(WorkerNode):
         """Drop the queued frames; the worker resets the Slam (map included) before the next frame.
 
         Thread-safe (the slam node's mapper calls it from its reset service)."""
-        with self._cond:
-            self._generation += 1
-            waiting = len(self._pending) + len(self._prepared)
-            self._pending.clear()
-            self._prepared.clear()
-            self._cond.notify_all()
-            self.counters["dropped_reset"] += waiting
-            self.counters["resets"] += 1
+        self._pipeline.reset()
+        self.counters["resets"] += 1
+
+    def frames_waiting(self) -> tuple[int, int]:
+        """Frames waiting for the prepare stage, and prepared frames waiting for the track stage."""
+        return self._pipeline.waiting()
 
     @property
     def slam(self) -> Slam | None:
@@ -439,12 +378,7 @@ class TrackerNode(WorkerNode):
             response.message = "already paused"
             return response
         self._paused = True
-        with self._cond:
-            waiting = len(self._pending) + len(self._prepared)
-            self._pending.clear()
-            self._prepared.clear()
-            self._cond.notify_all()
-        self.counters["dropped_paused"] += waiting
+        self.counters["dropped_paused"] += self._pipeline.drop_waiting()
         response.message = "paused: incoming frames are dropped until resume"
         self.get_logger().info(response.message)
         return response
@@ -562,84 +496,17 @@ class TrackerNode(WorkerNode):
         })
         return health
 
-    # ------------------------------------------------------------------ worker threads
-    # Two stages, so that the next frame's decoding and keypoints overlap this frame's tracking:
-    # the prepare thread takes _pending (decode, checks, undistort, Slam.prepare) into _prepared;
-    # the track thread takes _prepared (Slam.process, publishing). Only the track thread calls
-    # process / reset / finish on a Slam; the prepare thread creates one per camera, and the
-    # track thread switches to it (finishing the old one) with the first frame prepared for it.
-
-    def _prepare_delay(self) -> float | None:
-        """(under _cond) Seconds until the next pending frame is prepared (None: wait to be notified)."""
-        if not self._pending:
-            return None
-        if not self.params["drop_backlog"]:
-            return 0.0  # every frame in order: _prepare waits for the free slot
-        return prepare_delay(time.monotonic(), self._tracking_since, self._stage_s["track"],
-                             self._stage_s["prepare"], bool(self._prepared))
-
-    def _prepare_loop(self) -> None:
-        # This thread already runs beside the track thread: Slam.prepare's side jobs run inline.
-        run_inline_on_this_thread()
-        while True:
-            with self._cond:
-                while not self._stop and (delay := self._prepare_delay()) != 0.0:
-                    self._cond.wait(0.5 if delay is None else min(delay, 0.5))
-                if self._stop:
-                    return
-                item = self._pending.popleft()
-            start = time.monotonic()
-            if not self._guarded("preparing a frame", lambda: self._prepare(item)):
-                return
-            with self._cond:
-                self._stage_s["prepare"].append(time.monotonic() - start)
-
-    def _prepare(self, item: _Input) -> None:
-        if item.generation != self._generation:
-            self.counters["dropped_reset"] += 1
-            return
+    # ------------------------------------------------------------------ worker stages (LivePipeline)
+    def _prepare(self, item: _Input) -> _Prepared | None:
+        """(prepare stage) Decode and prepare a frame; None when it was rejected (warned)."""
         decoded = self._decode(item)
         if decoded is None:
-            return
+            return None
         slam, frame = decoded
-        prepared = _Prepared(item, slam, slam.prepare(frame))
-        dropped = 0
-        with self._cond:
-            if self.params["drop_backlog"]:
-                dropped = len(self._prepared)
-                self._prepared.clear()
-            else:  # every frame in order: wait for the track thread
-                while self._prepared and not self._stop:
-                    self._cond.wait(0.5)
-            self._prepared.append(prepared)
-            self._cond.notify_all()
-        self.counters["dropped_busy"] += dropped
+        return _Prepared(item, slam, slam.prepare(frame))
 
-    def _track_loop(self) -> None:
-        while True:
-            with self._cond:
-                while not self._stop and not self._prepared and self._applied_generation == self._generation:
-                    self._cond.wait(0.5)
-                if self._stop:
-                    return
-                generation = self._generation
-                item = None if self._applied_generation != generation else self._prepared.popleft()
-                start = self._tracking_since = time.monotonic()
-                self._cond.notify_all()  # the prepare thread may wait for the free slot
-            if item is None:
-                step = lambda: self._apply_reset(generation)  # noqa: E731
-            else:
-                step = lambda: self._track(item)  # noqa: E731
-            if not self._guarded("tracking", step):
-                return
-            with self._cond:
-                self._tracking_since = None
-                if item is not None:
-                    self._stage_s["track"].append(time.monotonic() - start)
-                self._cond.notify_all()  # idle: the prepare thread may be waiting for this
-
-    def _apply_reset(self, generation: int) -> None:
-        self._applied_generation = generation
+    def _apply_reset(self) -> None:
+        """(track stage) End the trajectory and start the next one."""
         if self._slam is not None:
             self._save_ended_trajectory("reset")
             self._slam.reset()
@@ -653,7 +520,7 @@ class TrackerNode(WorkerNode):
             self._path_pub.publish(self._path)  # an empty path clears RViz's display
 
     def _slam_for(self, camera: PinholeCamera) -> Slam | None:
-        """(prepare thread) The Slam for ``camera``: created on the first frame and when camera_info changes."""
+        """(prepare stage) The Slam for ``camera``: created on the first frame and when camera_info changes."""
         if self._preparing_slam is not None and camera == self._raw_camera:
             return self._preparing_slam
         try:
@@ -670,7 +537,7 @@ class TrackerNode(WorkerNode):
         return slam
 
     def _decode(self, item: _Input) -> tuple[Slam, Frame] | None:
-        """(prepare thread) The message pair as an undistorted core Frame, or None (warned)."""
+        """(prepare stage) The message pair as an undistorted core Frame, or None (warned)."""
         stamp = item.color.header.stamp
         seconds = stamp_to_seconds(stamp)
         where = f"frame at t={seconds:.6f}"
@@ -703,11 +570,8 @@ class TrackerNode(WorkerNode):
         self._frame_index += 1  # unique within the node's life (a Slam keys its trajectory by it)
         return slam, frame
 
-    def _track(self, item: _Prepared) -> None:
-        """(track thread) Track a prepared frame with its Slam and publish the result."""
-        if item.input.generation != self._applied_generation:
-            self.counters["dropped_reset"] += 1
-            return
+    def _track(self, item: _Prepared) -> FrameResult:
+        """(track stage) Track a prepared frame with its Slam."""
         if item.slam is not self._slam:  # the first frame of a new camera
             if self._slam is not None:
                 self.counters["resets"] += 1
@@ -715,15 +579,15 @@ class TrackerNode(WorkerNode):
                 self._save_ended_trajectory("new camera")
                 self._clear_outputs()
             self._slam = item.slam
-        result = self._slam.process(item.prepared)
-        if item.input.generation != self._generation:
-            self.counters["dropped_reset"] += 1  # reset while tracking: the result belongs to the old trajectory
-            return
+        return self._slam.process(item.prepared)
+
+    def _deliver(self, item: _Prepared, result: FrameResult) -> None:
+        """(track stage) Publish a frame's result and keep its pose."""
         self._publish(result, item.prepared.frame, item.input)
         self._append_to_journal()
 
     def _append_to_journal(self) -> None:
-        """(track thread) Every ``trajectory_save_period_s``, append the poses tracked since the last
+        """(track stage) Every ``trajectory_save_period_s``, append the poses tracked since the last
         time to ``trajectory_path``: a node that is killed (no shutdown) keeps its trajectory up to then."""
         period, path = self.params["trajectory_save_period_s"], self._trajectory_file()
         now = time.monotonic()
@@ -807,6 +671,10 @@ class TrackerNode(WorkerNode):
         pubs["pose"].publish(pose)
 
     # ------------------------------------------------------------------ shutdown
+    def _request_stop(self) -> None:
+        super()._request_stop()
+        self._pipeline.stop()
+
     def _write_outputs(self) -> None:
         """Finish the core's queued work and write the trajectory (``trajectory_path``)."""
         if self._slam is not None:
@@ -821,7 +689,7 @@ class TrackerNode(WorkerNode):
             self._shutdown_logger().warning(f"{path} keeps the {self._journal.rows} poses appended while tracking")
 
     def _save_ended_trajectory(self, why: str) -> None:
-        """(track thread) A reset or a new camera ends the trajectory: keep it as the next numbered segment.
+        """(track stage) A reset or a new camera ends the trajectory: keep it as the next numbered segment.
 
         The segments go next to ``trajectory_path`` (``trajectory.segment1.txt``, ...), so a
         restarted bag or a reset service call loses nothing; the trajectory still running at
@@ -845,7 +713,7 @@ class TrackerNode(WorkerNode):
         return pathlib.Path(path).expanduser() if path else None
 
     def _keep_journal_as(self, segment: pathlib.Path | None) -> None:
-        """(track thread) Stop appending to trajectory_path: delete the file (``segment`` None: the
+        """(track stage) Stop appending to trajectory_path: delete the file (``segment`` None: the
         trajectory was written elsewhere) or, when writing the segment failed (a full disk), move the
         poses appended so far there, which needs no space."""
         journal, self._journal = self._journal, None

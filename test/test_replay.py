@@ -319,7 +319,7 @@ def test_end_to_end_replay_into_slam(context, bag, tmp_path, rate):
 
         def done():
             nonlocal most_waiting
-            most_waiting = max(most_waiting, len(tracker._pending) + len(tracker._prepared))
+            most_waiting = max(most_waiting, sum(tracker.frames_waiting()))
             return replay.finished.is_set()
 
         spin_until(executor, done, "the end of the bag", timeout=120)

@@ -52,7 +52,7 @@ from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.runtime import check_qos_overrides
 from hero_slam_ros.status import status_lines
-from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, prepare_delay
+from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode
 
 pytestmark = pytest.mark.usefixtures("ros_domain")  # env set before any rclpy.init
 
@@ -353,10 +353,10 @@ class GatedSlam(Slam):
 
 @pytest.mark.parametrize("drop_backlog", [True, False])
 def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
-    """Frame 0 holds the track thread; frames 1-5 arrive. Live: only the newest (5) is tracked
+    """Frame 0 holds the track stage; frames 1-5 arrive. Live: only the newest (5) is tracked
     next. In order: frames queue (max_backlog = 2 waiting, one being prepared, one prepared),
     so 1 or 2 of them are dropped (oldest first, with a warning) depending on when the
-    prepare thread took frames 2 and 3."""
+    prepare stage took frames 2 and 3."""
     monkeypatch.setattr(tracker_module, "Slam", GatedSlam)
     GatedSlam.entered.clear()
     GatedSlam.release.clear()
@@ -372,7 +372,8 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     if drop_backlog:  # settled: frames 1-4 replaced, 5 waiting (no track time known yet: none prepared)
         graph.spin_until(lambda: node.counters["dropped_busy"] == 4, "the newest frame waiting")
     else:  # settled: frames 1-5 are one prepared, one held by the prepare thread, waiting or dropped
-        graph.spin_until(lambda: len(node._prepared) == 1 and len(node._pending) + node.counters["dropped_busy"] == 3,
+        graph.spin_until(lambda: node.frames_waiting()[1] == 1
+                         and node.frames_waiting()[0] + node.counters["dropped_busy"] == 3,
                          "the queues full")
     GatedSlam.release.set()
     graph.spin_until(lambda: len(graph.received["odometry"]) + node.counters["dropped_busy"] == 6
@@ -386,22 +387,6 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     else:
         assert kept == sorted(kept) and kept[0] == 0 and kept[-2:] == [4, 5], kept  # the oldest were dropped
         assert 1 <= dropped <= 2 and len(kept) + dropped == 6 and node.warnings["backlog"] == dropped
-
-
-def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_long():
-    now = 100.0
-    assert prepare_delay(now, None, [], [], slot_full=False) == 0.0  # the track thread is idle
-    assert prepare_delay(now, now - 1.0, [], [], slot_full=False) is None  # first frame: unknown length
-    short, long, prep = [0.045] * 8, [0.2] * 8, [0.02] * 8
-    # feature_metric-like (2-3 prepare times): every frame at once, a newer one replacing a prepared one
-    assert prepare_delay(now, now - 0.01, short, prep, slot_full=True) == 0.0
-    # slam-like (10 prepare times): from start + short track - long prepare, one per tracked frame
-    assert prepare_delay(now, now - 0.05, long, prep, slot_full=False) == pytest.approx(0.2 - 0.02 - 0.05)
-    assert prepare_delay(now, now - 0.5, long, prep, slot_full=False) == 0.0  # overdue
-    assert prepare_delay(now, now - 0.5, long, prep, slot_full=True) is None  # already prepared
-    spread = [0.1, 0.2, 0.3, 0.4]  # the 25th percentile of track times, the 75th of prepare times
-    assert prepare_delay(now, now, spread, [0.01, 0.02, 0.03, 0.05], slot_full=False) == pytest.approx(0.175 - 0.035)
-    assert prepare_delay(now, now, [0.3], [0.02], slot_full=False) == pytest.approx(0.28)  # one of each so far
 
 
 class FailingSlam(Slam):
