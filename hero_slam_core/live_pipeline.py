@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from .parallel import run_inline_on_this_thread
+from .parallel import opencv_on_calling_threads, run_inline_on_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +178,9 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     # ------------------------------------------------------------------ threads
     def start(self, spawn: Callable[[Callable[[], None], str], None] | None = None) -> None:
         """Start both stages: ``spawn(target, name)`` starts a thread (a node keeps its threads to
-        join them on shutdown); by default a daemon thread each."""
+        join them on shutdown); by default a daemon thread each. From here on the process's
+        OpenCV calls run on their callers' threads (:func:`~.parallel.opencv_on_calling_threads`)."""
+        opencv_on_calling_threads()  # the two stages already keep the cores busy
         if spawn is None:
             def spawn(target, name):
                 threading.Thread(target=target, name=name, daemon=True).start()

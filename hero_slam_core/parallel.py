@@ -14,6 +14,7 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
+import cv2
 import torch
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -44,6 +45,16 @@ def run_inline_on_this_thread() -> None:
     for the GIL (the live tracker: 29.5 / 29.0 Hz inline against 24.6 / 25.6 Hz with its prepare
     split across workers, 40 s runs at 30 Hz input)."""
     _THIS_THREAD.inline = True
+
+
+def opencv_on_calling_threads() -> None:
+    """Run every OpenCV call on the thread that makes it (``cv2.setNumThreads(1)``; OpenCV's
+    setting is process-wide). Where two busy threads already share the cores (a live tracker's
+    stages), OpenCV's own pool splitting their keypoint detection and filters only contends
+    with them: the tracker node at 30 Hz on two cores used 1.10-1.43 cores against 1.23-1.64,
+    latency better in 7 of 10 alternating runs (bench/RESULTS.md). Offline, where
+    ``in_background`` runs beside the caller, it gains nothing (ORB 5.2 ms on one thread or two)."""
+    cv2.setNumThreads(1)
 
 
 def in_background(job: Callable, *args) -> Future:

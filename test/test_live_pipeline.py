@@ -217,3 +217,11 @@ def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_lo
     spread = [0.1, 0.2, 0.3, 0.4]  # the 25th percentile of track times, the 75th of prepare times
     assert prepare_delay(now, now, spread, [0.01, 0.02, 0.03, 0.05], slot_full=False) == pytest.approx(0.175 - 0.035)
     assert prepare_delay(now, now, [0.3], [0.02], slot_full=False) == pytest.approx(0.28)  # one of each so far
+
+
+def test_starting_the_stages_keeps_opencv_on_the_calling_threads(pipelines):
+    import cv2
+
+    cv2.setNumThreads(2)
+    pipelines(Stages(hold=None), newest_only=True, max_backlog=1)
+    assert cv2.getNumThreads() == 1  # the two stages keep the cores busy: no OpenCV pool beside them
