@@ -102,6 +102,11 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     ``guard(stage, step)`` runs each step and returns False when the stage should end (a node
     counts and reports failures there). ``counters`` receives ``dropped_busy`` and
     ``dropped_reset`` (a node passes its own, so one set of counts holds every frame's fate).
+    ``opencv_on_callers``: from :meth:`start` on, the process's OpenCV calls run on their
+    callers' threads (:func:`~.parallel.opencv_on_calling_threads`), where the two stages keep
+    the cores busy; the slam executable, whose tracking takes many prepare times (one frame
+    prepared per tracked frame, beside mapping), tracked 3.0 / 2.9 Hz so against 3.2 / 3.1 Hz
+    with OpenCV's pool and leaves it.
     """
 
     def __init__(
@@ -115,12 +120,14 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
         max_backlog: int,
         guard: Callable[[str, Callable[[], None]], bool] = run_logged,
         counters: Counter | None = None,
+        opencv_on_callers: bool = True,
     ):
         if max_backlog < 1:
             raise ValueError(f"max_backlog must be at least 1, not {max_backlog}")
         self._prepare, self._track, self._deliver, self._apply_reset = prepare, track, deliver, apply_reset
         self.newest_only, self.max_backlog = newest_only, max_backlog
         self._guard = guard
+        self._opencv_on_callers = opencv_on_callers
         self.counters = counters if counters is not None else Counter()
         for key in ("dropped_busy", "dropped_reset"):
             self.counters.setdefault(key, 0)
@@ -178,9 +185,9 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     # ------------------------------------------------------------------ threads
     def start(self, spawn: Callable[[Callable[[], None], str], None] | None = None) -> None:
         """Start both stages: ``spawn(target, name)`` starts a thread (a node keeps its threads to
-        join them on shutdown); by default a daemon thread each. From here on the process's
-        OpenCV calls run on their callers' threads (:func:`~.parallel.opencv_on_calling_threads`)."""
-        opencv_on_calling_threads()  # the two stages already keep the cores busy
+        join them on shutdown); by default a daemon thread each."""
+        if self._opencv_on_callers:
+            opencv_on_calling_threads()
         if spawn is None:
             def spawn(target, name):
                 threading.Thread(target=target, name=name, daemon=True).start()

@@ -223,5 +223,7 @@ def test_starting_the_stages_keeps_opencv_on_the_calling_threads(pipelines):
     import cv2
 
     cv2.setNumThreads(2)
+    pipelines(Stages(hold=None), newest_only=True, max_backlog=1, opencv_on_callers=False)
+    assert cv2.getNumThreads() == 2  # as asked (the slam executable)
     pipelines(Stages(hold=None), newest_only=True, max_backlog=1)
     assert cv2.getNumThreads() == 1  # the two stages keep the cores busy: no OpenCV pool beside them
