@@ -51,6 +51,7 @@ def test_colour_encodings_decode_with_padded_rows(encoding, channels, to_rgb, pa
     pixels = np.random.default_rng(0).integers(0, 256, (4, 5, channels), dtype=np.uint8)
     rgb = conv.image_to_rgb(raw_image(pixels, encoding, pad))
     assert rgb.dtype == np.float32 and rgb.shape == (4, 5, 3)
+    assert rgb.flags["C_CONTIGUOUS"]  # pixels interleaved: what every later pass over the image reads
     np.testing.assert_array_equal(np.rint(rgb * 255), to_rgb(pixels))
 
 
@@ -58,7 +59,7 @@ def test_colour_encodings_decode_with_padded_rows(encoding, channels, to_rgb, pa
 def test_mono16_honours_byte_order(bigendian):
     pixels = np.array([[[0], [1]], [[0x1234], [65535]]], dtype=np.uint16)
     rgb = conv.image_to_rgb(raw_image(pixels, "mono16", pad=2, bigendian=bigendian))
-    np.testing.assert_allclose(rgb[..., 1], [[0, 1 / 65535], [0x1234 / 65535, 1]], rtol=1e-6)
+    np.testing.assert_allclose(rgb, np.repeat([[[0], [1 / 65535]], [[0x1234 / 65535], [1]]], 3, axis=2), rtol=1e-6)
 
 
 def test_rgb_image_round_trip_is_exact():

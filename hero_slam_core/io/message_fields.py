@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+import cv2
 import numpy as np
 
 from ..geometry import PinholeCamera, quaternion_to_rotation
@@ -20,14 +21,14 @@ class MessageError(ValueError):
     """A message that cannot be converted; the text names the field and the problem."""
 
 
-# encoding -> (channels, dtype, channel indices giving R, G, B)
+# encoding -> (channels, dtype, OpenCV's conversion to RGB or None)
 _COLOUR_ENCODINGS = {
-    "rgb8": (3, np.uint8, (0, 1, 2)),
-    "bgr8": (3, np.uint8, (2, 1, 0)),
-    "rgba8": (4, np.uint8, (0, 1, 2)),
-    "bgra8": (4, np.uint8, (2, 1, 0)),
-    "mono8": (1, np.uint8, (0, 0, 0)),
-    "mono16": (1, np.uint16, (0, 0, 0)),
+    "rgb8": (3, np.uint8, None),
+    "bgr8": (3, np.uint8, cv2.COLOR_BGR2RGB),
+    "rgba8": (4, np.uint8, cv2.COLOR_RGBA2RGB),
+    "bgra8": (4, np.uint8, cv2.COLOR_BGRA2RGB),
+    "mono8": (1, np.uint8, cv2.COLOR_GRAY2RGB),
+    "mono16": (1, np.uint16, cv2.COLOR_GRAY2RGB),
 }
 # encoding -> (dtype, metres per stored unit) as REP 118 defines them
 _DEPTH_ENCODINGS = {"16UC1": (np.uint16, 0.001), "32FC1": (np.float32, 1.0)}
@@ -57,11 +58,21 @@ def _unsupported(encoding: str, kind: str, supported: Mapping) -> MessageError:
 
 
 def image_to_rgb(msg) -> np.ndarray:
-    """sensor_msgs/Image -> float32 (H, W, 3) RGB in [0, 1] (grey replicated, alpha dropped)."""
+    """sensor_msgs/Image -> float32 (H, W, 3) RGB in [0, 1] (grey replicated, alpha dropped).
+
+    C-contiguous, pixels interleaved, as every later pass over the image expects: channels
+    picked by a list index came out planar, and copying that back cost the live tracker's
+    prepare stage about 3 ms a frame (grey conversion, device copy).
+    """
     if msg.encoding not in _COLOUR_ENCODINGS:
         raise _unsupported(msg.encoding, "colour", _COLOUR_ENCODINGS)
-    channels, dtype, order = _COLOUR_ENCODINGS[msg.encoding]
-    rgb = _pixels(msg, channels, dtype, "colour")[..., list(order)].astype(np.float32)
+    channels, dtype, conversion = _COLOUR_ENCODINGS[msg.encoding]
+    pixels = _pixels(msg, channels, dtype, "colour")
+    if not pixels.dtype.isnative:  # OpenCV reads native byte order only
+        pixels = pixels.astype(pixels.dtype.newbyteorder("="))
+    if conversion is not None:
+        pixels = cv2.cvtColor(pixels, conversion)
+    rgb = pixels.astype(np.float32, order="C")
     rgb /= np.iinfo(dtype).max
     return rgb
 
