@@ -81,11 +81,17 @@ def pipelines():
             assert not thread.is_alive(), f"{thread.name} did not stop"
 
 
-def test_newest_only_tracks_the_newest_frame_after_a_busy_one(pipelines):
+def busy_with_frame_0(pipelines, **kwargs) -> tuple[Stages, LivePipeline]:
+    """A pipeline whose track stage holds frame 0 until ``stages.release`` is set."""
     stages = Stages()
-    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1)
+    pipeline, _ = pipelines(stages, **kwargs)
     pipeline.submit(0)
     assert stages.entered.wait(TIMEOUT_S)
+    return stages, pipeline
+
+
+def test_newest_only_tracks_the_newest_frame_after_a_busy_one(pipelines):
+    stages, pipeline = busy_with_frame_0(pipelines, newest_only=True, max_backlog=1)
     for frame in range(1, 6):
         assert not pipeline.submit(frame)  # never an overflow: the newest replaces a waiting frame
     # No track time known yet: nothing is prepared while frame 0 tracks, the newest waits.
@@ -117,10 +123,7 @@ def test_newest_only_replaces_a_prepared_frame_that_waits(pipelines):
 
 
 def test_in_order_keeps_every_frame_until_the_backlog_overflows(pipelines):
-    stages = Stages()
-    pipeline, _ = pipelines(stages, newest_only=False, max_backlog=2)
-    pipeline.submit(0)
-    assert stages.entered.wait(TIMEOUT_S)
+    stages, pipeline = busy_with_frame_0(pipelines, newest_only=False, max_backlog=2)
     pipeline.submit(1)
     pipeline.submit(2)
     # Frame 1 prepared and waiting; the prepare stage holds 2 until the track stage is free.
@@ -133,10 +136,7 @@ def test_in_order_keeps_every_frame_until_the_backlog_overflows(pipelines):
 
 
 def test_reset_drops_waiting_and_overtaken_frames_and_resets_before_the_next(pipelines):
-    stages = Stages()
-    pipeline, _ = pipelines(stages, newest_only=False, max_backlog=5)
-    pipeline.submit(0)
-    assert stages.entered.wait(TIMEOUT_S)
+    stages, pipeline = busy_with_frame_0(pipelines, newest_only=False, max_backlog=5)
     pipeline.submit(1)
     wait_for(lambda: pipeline.waiting() == (0, 1), "frame 1 prepared")
     pipeline.reset()  # frame 1 waits (dropped at once), frame 0 is overtaken while it tracks
@@ -150,10 +150,7 @@ def test_reset_drops_waiting_and_overtaken_frames_and_resets_before_the_next(pip
 
 
 def test_drop_waiting_says_how_many_frames_it_dropped(pipelines):
-    stages = Stages()
-    pipeline, _ = pipelines(stages, newest_only=False, max_backlog=5)
-    pipeline.submit(0)
-    assert stages.entered.wait(TIMEOUT_S)
+    stages, pipeline = busy_with_frame_0(pipelines, newest_only=False, max_backlog=5)
     for frame in (1, 2, 3):
         pipeline.submit(frame)
     wait_for(lambda: stages.prepared[-1:] == [2], "frame 2 held by the prepare stage")
