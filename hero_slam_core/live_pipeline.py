@@ -103,10 +103,10 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     counts and reports failures there). ``counters`` receives ``dropped_busy`` and
     ``dropped_reset`` (a node passes its own, so one set of counts holds every frame's fate).
     ``opencv_on_callers``: from :meth:`start` on, the process's OpenCV calls run on their
-    callers' threads (:func:`~.parallel.opencv_on_calling_threads`), where the two stages keep
-    the cores busy; the slam executable, whose tracking takes many prepare times (one frame
-    prepared per tracked frame, beside mapping), tracked 3.0 / 2.9 Hz so against 3.2 / 3.1 Hz
-    with OpenCV's pool and leaves it.
+    callers' threads (:func:`~.parallel.opencv_on_calling_threads`), for when the two stages keep
+    the cores busy. The slam executable passes False: there tracking takes many prepare times
+    (one frame prepared per tracked frame, beside mapping), and it tracked 3.0 / 2.9 Hz with the
+    setting against 3.2 / 3.1 Hz with OpenCV's pool.
     """
 
     def __init__(
