@@ -6,7 +6,8 @@ and delivering the result) run on two threads, so the next frame is prepared whi
 tracked (OpenCV and torch release the GIL), and the producer (a ROS callback) never waits for
 either. A frame that finds the track stage idle is prepared by that stage itself (no hand-over,
 and its side jobs get the other core): where tracking keeps up, frames go through one thread;
-the prepare stage steps in while tracking is busy. The queues between them are bounded:
+the prepare stage steps in while tracking is busy (beside mapping it prepares every frame, see
+:class:`LivePipeline`). The queues between them are bounded:
 
 * ``newest_only`` (live cameras): each stage holds one frame, the newest replacing a waiting
   one (counted ``dropped_busy``); where tracking takes many times longer than preparing (the
@@ -98,16 +99,21 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     """The two stages and their queues (see the module docstring).
 
     ``prepare(raw)`` runs on either thread (the track thread's when it is idle), never on both at
-    once, and returns what the track stage needs, or None for a frame it rejected; ``track(prepared)`` and ``deliver(prepared, result)`` run on the
-    track thread, as does ``apply_reset()`` (before the first frame after :meth:`reset`).
+    once, and returns what the track stage needs, or None for a frame it rejected;
+    ``track(prepared)`` and ``deliver(prepared, result)`` run on the track thread, as does
+    ``apply_reset()`` (before the first frame after :meth:`reset`).
     ``guard(stage, step)`` runs each step and returns False when the stage should end (a node
     counts and reports failures there). ``counters`` receives ``dropped_busy`` and
     ``dropped_reset`` (a node passes its own, so one set of counts holds every frame's fate).
-    ``opencv_on_callers``: from :meth:`start` on, the process's OpenCV calls run on their
-    callers' threads (:func:`~.parallel.opencv_on_calling_threads`), for when the two stages keep
-    the cores busy. The slam executable passes False: there tracking takes many prepare times
-    (one frame prepared per tracked frame, beside mapping), and it tracked 3.0 / 2.9 Hz with the
-    setting against 3.2 / 3.1 Hz with OpenCV's pool.
+    ``beside_mapping``: the process maps too (the slam executable), on the same cores and the
+    same worker pool. Otherwise the two stages are its heavy work: from :meth:`start` on, its
+    OpenCV calls run on their callers' threads (:func:`~.parallel.opencv_on_calling_threads`),
+    and a frame that finds the track stage idle is prepared there, its side jobs on the pool.
+    Beside mapping the prepare stage prepares every frame and OpenCV keeps its pool: the slam
+    executable tracked 3.0 / 2.9 Hz with OpenCV on the calling threads against 3.2 / 3.1 Hz with
+    its pool, and on an idle track thread a frame's side jobs would queue behind the field's on
+    the shared pool (preparing there, it tracked 3.0 / 3.2 Hz against 2.8-3.4 Hz without: no
+    gain that its run-to-run spread shows).
     """
 
     def __init__(
@@ -121,14 +127,14 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
         max_backlog: int,
         guard: Callable[[str, Callable[[], None]], bool] = run_logged,
         counters: Counter | None = None,
-        opencv_on_callers: bool = True,
+        beside_mapping: bool = False,
     ):
         if max_backlog < 1:
             raise ValueError(f"max_backlog must be at least 1, not {max_backlog}")
         self._prepare, self._track, self._deliver, self._apply_reset = prepare, track, deliver, apply_reset
         self.newest_only, self.max_backlog = newest_only, max_backlog
         self._guard = guard
-        self._opencv_on_callers = opencv_on_callers
+        self._beside_mapping = beside_mapping
         self.counters = counters if counters is not None else Counter()
         for key in ("dropped_busy", "dropped_reset"):
             self.counters.setdefault(key, 0)
@@ -188,7 +194,7 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     def start(self, spawn: Callable[[Callable[[], None], str], None] | None = None) -> None:
         """Start both stages: ``spawn(target, name)`` starts a thread (a node keeps its threads to
         join them on shutdown); by default a daemon thread each."""
-        if self._opencv_on_callers:
+        if not self._beside_mapping:
             opencv_on_calling_threads()
         if spawn is None:
             def spawn(target, name):
@@ -204,8 +210,10 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
 
     def _prepare_delay(self) -> float | None:
         """(under _cond) Seconds until the next pending frame is prepared (None: wait to be notified)."""
-        if not self._pending or self._tracking_since is None:
-            return None  # nothing to prepare, or the track stage is idle: it prepares the frame itself
+        if not self._pending:
+            return None
+        if self._tracking_since is None:  # the track stage is idle: it prepares the frame itself
+            return 0.0 if self._beside_mapping else None
         if not self.newest_only:
             return 0.0  # every frame in order: _prepare_one waits for the free slot
         return prepare_delay(time.monotonic(), self._tracking_since, self._stage_s["track"],
@@ -261,7 +269,7 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
                 reset = self._applied_generation != generation
                 prepared_here = not reset and not self._prepared  # a frame that found this stage idle
                 queued = None if reset else (self._pending if prepared_here else self._prepared).popleft()
-                # Busy from now on, or once this stage has prepared its frame (never two preparations at once).
+                # Busy from now on, or once this stage has prepared its frame (no two preparations at once).
                 self._tracking_since = None if prepared_here else time.monotonic()
                 self._cond.notify_all()  # the prepare stage may wait for the free slot, or for this stage to be busy
             if reset:
@@ -272,14 +280,14 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
                 carry_on = self._timed_track(queued)
             with self._cond:
                 self._tracking_since = None
-                self._cond.notify_all()  # idle: the prepare stage leaves the next frame to this one
+                self._cond.notify_all()  # idle: the next frame is this stage's (beside mapping, the prepare stage's)
             if not carry_on:
                 return
 
     def _track_stage_has_work(self) -> bool:
         """(under _cond) A reset to apply, a prepared frame, or a frame the prepare stage has not taken."""
         return (self._applied_generation != self._generation or bool(self._prepared)
-                or (bool(self._pending) and not self._preparing))
+                or (bool(self._pending) and not self._preparing and not self._beside_mapping))
 
     def _prepare_and_track(self, queued: _Queued[Raw]) -> bool:
         """Prepare a frame on the track thread, then track it. A frame that arrives while this stage

@@ -270,11 +270,24 @@ def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_lo
     assert prepare_delay(now, now, [0.3], [0.02], slot_full=False) == pytest.approx(0.28)  # one of each so far
 
 
-def test_starting_the_stages_keeps_opencv_on_the_calling_threads(pipelines):
+def test_starting_the_stages_keeps_opencv_on_the_calling_threads_but_beside_mapping(pipelines):
     import cv2
 
     cv2.setNumThreads(2)
-    pipelines(Stages(hold=None), newest_only=True, max_backlog=1, opencv_on_callers=False)
-    assert cv2.getNumThreads() == 2  # as asked (the slam executable)
+    pipelines(Stages(hold=None), newest_only=True, max_backlog=1, beside_mapping=True)
+    assert cv2.getNumThreads() == 2  # as it was (the slam executable)
     pipelines(Stages(hold=None), newest_only=True, max_backlog=1)
     assert cv2.getNumThreads() == 1  # the two stages keep the cores busy: no OpenCV pool beside them
+
+
+def test_beside_mapping_the_prepare_stage_prepares_every_frame(pipelines):
+    stages = Stages(hold=1, prepare_s=0.005)
+    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1, beside_mapping=True)
+    pipeline.submit(0)
+    wait_for(lambda: len(stages.delivered) == 1, "frame 0")
+    pipeline.submit(1)
+    assert stages.entered.wait(TIMEOUT_S)
+    pipeline.submit(2)
+    stages.release.set()
+    wait_for(lambda: len(stages.delivered) == 3, "frame 2 tracked")
+    assert stages.prepared_on == {0: "hero-slam-prepare", 1: "hero-slam-prepare", 2: "hero-slam-prepare"}

@@ -242,7 +242,7 @@ def test_tracks_with_the_field_and_publishes_the_shared_map(graphs, room, tmp_pa
 def test_live_slam_node_with_the_learned_front_end(graphs, room, quick_yaml, tmp_path, monkeypatch):
     """The learned front-end in a live (drop_backlog) slam node: SuperPoint detects the next
     frame in the prepare thread while the track thread tracks the current one (LightGlue's
-    matching included); a frame that finds the track thread idle (the first) is detected there. The weights are random (made here), so matches rarely verify and the
+    matching included). The weights are random (made here), so matches rarely verify and the
     field's rendering losses carry the poses."""
     torch.manual_seed(0)
     superpoint, lightglue = tmp_path / "superpoint_v1.pth", tmp_path / "superpoint_lightglue.pth"
@@ -290,13 +290,10 @@ def test_live_slam_node_with_the_learned_front_end(graphs, room, quick_yaml, tmp
         index = round((conv.stamp_to_ns(msg.header.stamp) - t0) / PERIOD_NS)
         truth = first @ frames[min(index, N_FRAMES - 1)].gt_pose
         assert np.linalg.norm(odometry_pose(msg)[:3, 3] - truth[:3, 3]) < 0.02, index
-    detected_on = [name for name, _, _ in calls["detect"]]
-    assert detected_on[0] == "hero-slam-tracker" and "hero-slam-prepare" in detected_on, detected_on
-    assert set(detected_on) == {"hero-slam-tracker", "hero-slam-prepare"}, detected_on
+    assert {name for name, _, _ in calls["detect"]} == {"hero-slam-prepare"}
     assert {name for name, _, _ in calls["match"]} == {"hero-slam-tracker"}
     assert {name for name, _, _ in calls["process"]} == {"hero-slam-tracker"}
-    overlapping = [(d0, d1) for name, d0, d1 in calls["detect"] for _, p0, p1 in calls["process"]
-                   if name == "hero-slam-prepare" and d0 < p1 and p0 < d1]
+    overlapping = [(d0, d1) for _, d0, d1 in calls["detect"] for _, p0, p1 in calls["process"] if d0 < p1 and p0 < d1]
     assert overlapping, (calls["detect"], calls["process"])  # detection ran while a frame was tracked
     assert set(tracker.last_warnings) <= {"no_sync"}, tracker.last_warnings
 
