@@ -4,10 +4,7 @@ A camera delivers frames at its own rate, whatever tracking costs. A prepare sta
 checks, :meth:`Slam.prepare`: device copy, keypoints) and a track stage (:meth:`Slam.process`
 and delivering the result) run on two threads, so the next frame is prepared while this one is
 tracked (OpenCV and torch release the GIL), and the producer (a ROS callback) never waits for
-either. A frame that finds the track stage idle is prepared by that stage itself (no hand-over,
-and its side jobs get the other core): where tracking keeps up, frames go through one thread;
-the prepare stage steps in while tracking is busy (beside mapping it prepares every frame, see
-:class:`LivePipeline`). The queues between them are bounded:
+either. The queues between them are bounded:
 
 * ``newest_only`` (live cameras): each stage holds one frame, the newest replacing a waiting
   one (counted ``dropped_busy``); where tracking takes many times longer than preparing (the
@@ -47,11 +44,10 @@ _STAGE_HISTORY = 32  # recent stage durations kept for prepare_delay
 _WAIT_S = 0.5  # longest wait before a stage looks at its stop flag again
 
 
-def prepare_delay(now: float, tracking_since: float, track_s: Sequence[float], prepare_s: Sequence[float],
+def prepare_delay(now: float, tracking_since: float | None, track_s: Sequence[float], prepare_s: Sequence[float],
                   slot_full: bool) -> float | None:
-    """Seconds until the prepare stage should prepare the newest waiting frame while the track
-    stage is busy with the frame it took at ``tracking_since`` (None: until the track stage takes
-    or finishes a frame), for the ``newest_only`` regime.
+    """Seconds until the prepare stage should prepare the newest waiting frame (None: until the
+    track stage takes or finishes a frame), for the ``newest_only`` regime.
 
     Where tracking takes at most a few prepare times (feature_metric: 2-3) every frame is
     prepared at once, a newer one replacing a prepared frame that waits: the pipeline keeps
@@ -61,6 +57,8 @@ def prepare_delay(now: float, tracking_since: float, track_s: Sequence[float], p
     frame's start + a short track time - a long prepare time. While the track stage is busy
     with no track time measured yet (the first frame's map fit), nothing is prepared.
     """
+    if tracking_since is None:
+        return 0.0  # the track stage is idle: it wants a frame now
     if not track_s or not prepare_s:
         return None
     track_q1, track_median, _ = _quartiles(track_s)
@@ -98,22 +96,17 @@ class _Queued(Generic[Raw]):
 class LivePipeline(Generic[Raw, Prepared, Result]):
     """The two stages and their queues (see the module docstring).
 
-    ``prepare(raw)`` runs on either thread (the track thread's when it is idle), never on both at
-    once, and returns what the track stage needs, or None for a frame it rejected;
-    ``track(prepared)`` and ``deliver(prepared, result)`` run on the track thread, as does
-    ``apply_reset()`` (before the first frame after :meth:`reset`).
+    ``prepare(raw)`` runs on the prepare thread and returns what the track stage needs, or None
+    for a frame it rejected; ``track(prepared)`` and ``deliver(prepared, result)`` run on the
+    track thread, as does ``apply_reset()`` (before the first frame after :meth:`reset`).
     ``guard(stage, step)`` runs each step and returns False when the stage should end (a node
     counts and reports failures there). ``counters`` receives ``dropped_busy`` and
     ``dropped_reset`` (a node passes its own, so one set of counts holds every frame's fate).
-    ``beside_mapping``: the process maps too (the slam executable), on the same cores and the
-    same worker pool. Otherwise the two stages are its heavy work: from :meth:`start` on, its
-    OpenCV calls run on their callers' threads (:func:`~.parallel.opencv_on_calling_threads`),
-    and a frame that finds the track stage idle is prepared there, its side jobs on the pool.
-    Beside mapping the prepare stage prepares every frame and OpenCV keeps its pool: the slam
-    executable tracked 3.0 / 2.9 Hz with OpenCV on the calling threads against 3.2 / 3.1 Hz with
-    its pool, and on an idle track thread a frame's side jobs would queue behind the field's on
-    the shared pool (preparing there, it tracked 3.0 / 3.2 Hz against 2.8-3.4 Hz without: no
-    gain that its run-to-run spread shows).
+    ``opencv_on_callers``: from :meth:`start` on, the process's OpenCV calls run on their
+    callers' threads (:func:`~.parallel.opencv_on_calling_threads`), for when the two stages keep
+    the cores busy. The slam executable passes False: there tracking takes many prepare times
+    (one frame prepared per tracked frame, beside mapping), and it tracked 3.0 / 2.9 Hz with the
+    setting against 3.2 / 3.1 Hz with OpenCV's pool.
     """
 
     def __init__(
@@ -127,14 +120,14 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
         max_backlog: int,
         guard: Callable[[str, Callable[[], None]], bool] = run_logged,
         counters: Counter | None = None,
-        beside_mapping: bool = False,
+        opencv_on_callers: bool = True,
     ):
         if max_backlog < 1:
             raise ValueError(f"max_backlog must be at least 1, not {max_backlog}")
         self._prepare, self._track, self._deliver, self._apply_reset = prepare, track, deliver, apply_reset
         self.newest_only, self.max_backlog = newest_only, max_backlog
         self._guard = guard
-        self._beside_mapping = beside_mapping
+        self._opencv_on_callers = opencv_on_callers
         self.counters = counters if counters is not None else Counter()
         for key in ("dropped_busy", "dropped_reset"):
             self.counters.setdefault(key, 0)
@@ -142,7 +135,6 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
         self._stop = False
         self._pending: deque[_Queued[Raw]] = deque()
         self._prepared: deque[_Queued[Prepared]] = deque()  # at most one
-        self._preparing = False  # the prepare stage holds a frame (the track stage then waits for it)
         self._generation = 0
         self._applied_generation = 0  # the track stage's
         # Recent stage durations (s) and when the track stage took its current frame (monotonic
@@ -194,7 +186,7 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     def start(self, spawn: Callable[[Callable[[], None], str], None] | None = None) -> None:
         """Start both stages: ``spawn(target, name)`` starts a thread (a node keeps its threads to
         join them on shutdown); by default a daemon thread each."""
-        if not self._beside_mapping:
+        if self._opencv_on_callers:
             opencv_on_calling_threads()
         if spawn is None:
             def spawn(target, name):
@@ -212,8 +204,6 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
         """(under _cond) Seconds until the next pending frame is prepared (None: wait to be notified)."""
         if not self._pending:
             return None
-        if self._tracking_since is None:  # the track stage is idle: it prepares the frame itself
-            return 0.0 if self._beside_mapping else None
         if not self.newest_only:
             return 0.0  # every frame in order: _prepare_one waits for the free slot
         return prepare_delay(time.monotonic(), self._tracking_since, self._stage_s["track"],
@@ -229,15 +219,11 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
                 if self._stop:
                     return
                 queued = self._pending.popleft()
-                self._preparing = True
             start = time.monotonic()
-            carry_on = self._guard("preparing a frame", lambda: self._prepare_one(queued))
-            with self._cond:
-                self._preparing = False
-                self._stage_s["prepare"].append(time.monotonic() - start)
-                self._cond.notify_all()  # the track stage may wait for this frame
-            if not carry_on:
+            if not self._guard("preparing a frame", lambda: self._prepare_one(queued)):
                 return
+            with self._cond:
+                self._stage_s["prepare"].append(time.monotonic() - start)
 
     def _prepare_one(self, queued: _Queued[Raw]) -> None:
         if queued.generation != self._generation:
@@ -261,64 +247,33 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
     def _track_loop(self) -> None:
         while True:
             with self._cond:
-                while not self._stop and not self._track_stage_has_work():
+                while not self._stop and not self._prepared and self._applied_generation == self._generation:
                     self._cond.wait(_WAIT_S)
                 if self._stop:
                     return
                 generation = self._generation
-                reset = self._applied_generation != generation
-                prepared_here = not reset and not self._prepared  # a frame that found this stage idle
-                queued = None if reset else (self._pending if prepared_here else self._prepared).popleft()
-                # Busy from now on, or once this stage has prepared its frame (no two preparations at once).
-                self._tracking_since = None if prepared_here else time.monotonic()
-                self._cond.notify_all()  # the prepare stage may wait for the free slot, or for this stage to be busy
-            if reset:
-                carry_on = self._guard("tracking", lambda: self._reset_to(generation))
-            elif prepared_here:
-                carry_on = self._prepare_and_track(queued)
+                queued = None if self._applied_generation != generation else self._prepared.popleft()
+                start = self._tracking_since = time.monotonic()
+                self._cond.notify_all()  # the prepare stage may wait for the free slot
+            if queued is None:
+                step = lambda: self._reset_to(generation)  # noqa: E731
             else:
-                carry_on = self._timed_track(queued)
+                step = lambda: self._track_one(queued)  # noqa: E731
+            if not self._guard("tracking", step):
+                return
             with self._cond:
                 self._tracking_since = None
-                self._cond.notify_all()  # idle: the next frame is this stage's (beside mapping, the prepare stage's)
-            if not carry_on:
-                return
-
-    def _track_stage_has_work(self) -> bool:
-        """(under _cond) A reset to apply, a prepared frame, or a frame the prepare stage has not taken."""
-        return (self._applied_generation != self._generation or bool(self._prepared)
-                or (bool(self._pending) and not self._preparing and not self._beside_mapping))
-
-    def _prepare_and_track(self, queued: _Queued[Raw]) -> bool:
-        """Prepare a frame on the track thread, then track it. A frame that arrives while this stage
-        is idle needs no hand-over, and its side jobs (``in_background``) get the other core,
-        which the prepare stage's inline ones cannot: where tracking keeps up, every frame takes
-        this way, as a single thread would, and the prepare stage steps in while this one is busy."""
-        start = time.monotonic()
-        prepared: list[Prepared | None] = []
-        carry_on = self._guard("preparing a frame", lambda: prepared.append(self._prepare(queued.item)))
-        with self._cond:
-            self._stage_s["prepare"].append(time.monotonic() - start)
-            self._tracking_since = time.monotonic()  # busy: the prepare stage may take the next frame
-            self._cond.notify_all()
-        if not carry_on or not prepared or prepared[0] is None:
-            return carry_on
-        return self._timed_track(_Queued(queued.generation, prepared[0]))
-
-    def _timed_track(self, queued: _Queued[Prepared]) -> bool:
-        start = time.monotonic()
-        carry_on = self._guard("tracking", lambda: self._track_one(queued))
-        with self._cond:
-            self._stage_s["track"].append(time.monotonic() - start)
-        return carry_on
+                if queued is not None:
+                    self._stage_s["track"].append(time.monotonic() - start)
+                self._cond.notify_all()  # idle: the prepare stage may be waiting for this
 
     def _reset_to(self, generation: int) -> None:
         self._applied_generation = generation
         self._apply_reset()
 
     def _track_one(self, queued: _Queued[Prepared]) -> None:
-        if queued.generation != self._generation:
-            self.counters["dropped_reset"] += 1  # prepared before a reset
+        if queued.generation != self._applied_generation:
+            self.counters["dropped_reset"] += 1  # prepared before a reset, queued after it
             return
         result = self._track(queued.item)
         if queued.generation != self._generation:

@@ -223,7 +223,7 @@ class TrackerNode(WorkerNode):
         self._pipeline: LivePipeline[_Input, _Prepared, FrameResult] = LivePipeline(
             self._prepare, self._track, self._deliver, self._apply_reset, newest_only=p["drop_backlog"],
             max_backlog=p["max_backlog"], guard=self._guarded, counters=self.counters,
-            beside_mapping=self._in_process_mapping)
+            opencv_on_callers=not self._in_process_mapping)
         # Prepare-stage state.
         self._preparing_slam: Slam | None = None
         self._raw_camera: PinholeCamera | None = None

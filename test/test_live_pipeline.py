@@ -23,16 +23,13 @@ def wait_for(condition, what: str) -> None:
 
 
 class Stages:
-    """Callbacks that record what each stage saw; tracking frame ``hold`` (preparing frame
-    ``hold_prepare``) waits for ``release``."""
+    """Callbacks that record what each stage saw; tracking frame ``hold`` waits for ``release``."""
 
-    def __init__(self, hold: int | None = 0, fail_prepare=(), fail_track=(), reject=(), prepare_s: float = 0.0,
-                 hold_prepare: int | None = None):
+    def __init__(self, hold: int | None = 0, fail_prepare=(), fail_track=(), reject=(), prepare_s: float = 0.0):
         self.hold, self.fail_prepare, self.fail_track, self.reject = hold, set(fail_prepare), set(fail_track), set(reject)
-        self.prepare_s, self.hold_prepare = prepare_s, hold_prepare
+        self.prepare_s = prepare_s
         self.entered, self.release = threading.Event(), threading.Event()
         self.prepared: list[int] = []
-        self.prepared_on: dict[int, str] = {}  # frame -> the thread that prepared it
         self.delivered: list[tuple[int, str]] = []
         self.events: list[str] = []  # "track N" and "reset", in order
 
@@ -40,11 +37,7 @@ class Stages:
         if frame in self.fail_prepare:
             raise RuntimeError(f"cannot prepare {frame}")
         time.sleep(self.prepare_s)
-        if frame == self.hold_prepare:
-            self.entered.set()
-            assert self.release.wait(TIMEOUT_S)
         self.prepared.append(frame)
-        self.prepared_on[frame] = threading.current_thread().name
         return None if frame in self.reject else frame
 
     def track(self, frame: int) -> str:
@@ -129,54 +122,6 @@ def test_newest_only_replaces_a_prepared_frame_that_waits(pipelines):
     assert [frame for frame, _ in stages.delivered] == [0, 1, 2, 4]
 
 
-def test_a_frame_that_finds_the_track_stage_idle_is_prepared_there(pipelines):
-    """No hand-over (and the other core for its side jobs) for a frame that finds tracking idle;
-    while tracking is busy, the prepare stage prepares the next frame."""
-    stages = Stages(hold=1, prepare_s=0.005)
-    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1)
-    pipeline.submit(0)
-    wait_for(lambda: len(stages.delivered) == 1, "frame 0")
-    pipeline.submit(1)
-    assert stages.entered.wait(TIMEOUT_S)
-    pipeline.submit(2)
-    wait_for(lambda: 2 in stages.prepared, "frame 2 prepared while 1 tracks")
-    stages.release.set()
-    wait_for(lambda: len(stages.delivered) == 3, "frame 2 tracked")
-    assert [frame for frame, _ in stages.delivered] == [0, 1, 2]
-    assert stages.prepared_on == {0: "hero-slam-tracker", 1: "hero-slam-tracker", 2: "hero-slam-prepare"}
-
-
-def test_the_prepare_stage_waits_while_the_track_stage_prepares(pipelines):
-    """Never two preparations at once (a node's prepare step switches its Slam on a new camera)."""
-    stages = Stages(hold=None, hold_prepare=2, prepare_s=0.005)
-    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1)
-    for frame in (0, 1):  # short tracking measured: a frame that finds tracking busy is prepared at once
-        pipeline.submit(frame)
-        wait_for(lambda f=frame: (f, f"pose {f}") in stages.delivered, f"frame {frame}")
-    pipeline.submit(2)
-    assert stages.entered.wait(TIMEOUT_S)  # the idle track stage prepares frame 2
-    pipeline.submit(3)
-    time.sleep(0.2)
-    assert pipeline.waiting() == (1, 0) and 3 not in stages.prepared
-    stages.release.set()
-    wait_for(lambda: len(stages.delivered) == 4, "frame 3")
-    assert [frame for frame, _ in stages.delivered] == [0, 1, 2, 3]
-
-
-def test_a_reset_while_the_track_stage_prepares_drops_that_frame(pipelines):
-    stages = Stages(hold=None, hold_prepare=0)
-    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1)
-    pipeline.submit(0)
-    assert stages.entered.wait(TIMEOUT_S)  # the idle track stage prepares frame 0
-    pipeline.reset()
-    stages.release.set()
-    wait_for(lambda: stages.events == ["reset"], "the reset")
-    pipeline.submit(1)
-    wait_for(lambda: len(stages.delivered) == 1, "frame 1")
-    assert stages.events == ["reset", "track 1"] and stages.delivered == [(1, "pose 1")]
-    assert pipeline.counters["dropped_reset"] == 1  # frame 0: prepared, never tracked
-
-
 def test_in_order_keeps_every_frame_until_the_backlog_overflows(pipelines):
     stages, pipeline = busy_with_frame_0(pipelines, newest_only=False, max_backlog=2)
     pipeline.submit(1)
@@ -257,6 +202,7 @@ def test_max_backlog_must_be_positive():
 
 def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_long():
     now = 100.0
+    assert prepare_delay(now, None, [], [], slot_full=False) == 0.0  # the track stage is idle
     assert prepare_delay(now, now - 1.0, [], [], slot_full=False) is None  # first frame: unknown length
     short, long, prep = [0.045] * 8, [0.2] * 8, [0.02] * 8
     # feature_metric-like (2-3 prepare times): every frame at once, a newer one replacing a prepared one
@@ -270,24 +216,11 @@ def test_prepare_delay_pipelines_short_tracking_and_prepares_just_in_time_for_lo
     assert prepare_delay(now, now, [0.3], [0.02], slot_full=False) == pytest.approx(0.28)  # one of each so far
 
 
-def test_starting_the_stages_keeps_opencv_on_the_calling_threads_but_beside_mapping(pipelines):
+def test_starting_the_stages_keeps_opencv_on_the_calling_threads(pipelines):
     import cv2
 
     cv2.setNumThreads(2)
-    pipelines(Stages(hold=None), newest_only=True, max_backlog=1, beside_mapping=True)
-    assert cv2.getNumThreads() == 2  # as it was (the slam executable)
+    pipelines(Stages(hold=None), newest_only=True, max_backlog=1, opencv_on_callers=False)
+    assert cv2.getNumThreads() == 2  # as asked (the slam executable)
     pipelines(Stages(hold=None), newest_only=True, max_backlog=1)
     assert cv2.getNumThreads() == 1  # the two stages keep the cores busy: no OpenCV pool beside them
-
-
-def test_beside_mapping_the_prepare_stage_prepares_every_frame(pipelines):
-    stages = Stages(hold=1, prepare_s=0.005)
-    pipeline, _ = pipelines(stages, newest_only=True, max_backlog=1, beside_mapping=True)
-    pipeline.submit(0)
-    wait_for(lambda: len(stages.delivered) == 1, "frame 0")
-    pipeline.submit(1)
-    assert stages.entered.wait(TIMEOUT_S)
-    pipeline.submit(2)
-    stages.release.set()
-    wait_for(lambda: len(stages.delivered) == 3, "frame 2 tracked")
-    assert stages.prepared_on == {0: "hero-slam-prepare", 1: "hero-slam-prepare", 2: "hero-slam-prepare"}
