@@ -508,9 +508,16 @@ def test_module_entry_point_exits_cleanly(tmp_path):
 
 
 def thread_niceness(pid: int) -> list[int]:
-    """The niceness of each thread of process ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
-    stats = [(task / "stat").read_text() for task in Path(f"/proc/{pid}/task").iterdir()]
-    return [int(stat.rsplit(")", 1)[1].split()[16]) for stat in stats]
+    """The niceness of each thread of process ``pid`` (field 19 of /proc/PID/task/TID/stat); a
+    thread that ends while they are read is left out."""
+    niceness = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except (FileNotFoundError, ProcessLookupError):  # listed, then ended
+            continue
+        niceness.append(int(stat.rsplit(")", 1)[1].split()[16]))
+    return niceness
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="per-thread niceness is read from Linux's /proc")
