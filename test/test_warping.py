@@ -405,27 +405,72 @@ def test_patch_centres_take_the_steepest_pixel_of_each_cell_with_depth():
 
 def test_keypoint_centres_are_capped_and_grid_cells_fill_the_budget():
     """With 100 verified keypoints and a budget of 64 centres, the keypoints alone would take all
-    64; ``max_keypoint_patches: 10`` keeps 10 of them, taken evenly from their list, and the
-    steepest pixels of grid cells fill the rest of the budget."""
+    64; ``max_keypoint_patches: 10`` keeps 10 of them, taken evenly from their list, and patches
+    at the steepest pixels of grid cells fill the rest of the budget."""
     ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
     rng = np.random.default_rng(0)
     pixels = np.stack([rng.integers(20, 140, 100), rng.integers(20, 100, 100)], 1).astype(np.float32)
     corr = Correspondences(pixels, pixels, np.ones((100, 3), np.float32), np.ones(100, bool), np.eye(4),
                            np.arange(100), np.arange(100), np.ones(100, np.float32))
-    centres = {}
+    centres, patches = {}, {}
     for cap in (None, 10):
         term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], n_patches=64, max_keypoint_patches=cap))
-        u, v = term._patch_centres(ref, corr, 64, margin=4)
+        u, v, taken = term._keypoint_centres(ref, corr, 64, margin=4)
+        assert taken == len(u)  # all inside the margin
         centres[cap] = np.stack([u.numpy(), v.numpy()], 1)
+        (patches[cap],) = term._prepare_patches(ref, corr, 64, [3])
     assert np.array_equal(centres[None], pixels[:64])  # no limit: the budget is all keypoints
-    kept = pixels[np.linspace(0, 99, 10).round().astype(int)]
-    assert np.array_equal(centres[10][:10], kept)
-    grid = centres[10][10:]
-    assert 40 <= len(grid) <= 54  # the cells for the 54 centres left (whole cells only)
-    assert not {tuple(p) for p in grid} & {tuple(p) for p in pixels.astype(int)}  # grid picks, not keypoints
-    assert grid[:, 0].max() - grid[:, 0].min() > 100 and grid[:, 1].max() - grid[:, 1].min() > 70  # spread out
+    assert np.array_equal(centres[10], pixels[np.linspace(0, 99, 10).round().astype(int)])
+    lifted, _ = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._lift_patches(
+        ref, torch.from_numpy(centres[10][:, 0]), torch.from_numpy(centres[10][:, 1]), [3], None)
+    cells = patches[10]["scale"][lifted:]  # after the keypoint patches: the cells' 54 at most
+    assert 30 <= len(cells) <= 54
+    assert len(patches[None]["scale"]) <= 64
     with pytest.raises(ConfigError, match="max_keypoint_patches must be >= 0"):
         load_config([], {"warping": {"max_keypoint_patches": -1}})
+
+
+def test_patches_lifted_apart_equal_patches_lifted_together():
+    """Keypoint patches are lifted per frame and the grid cells' once per reference; each patch
+    is computed on its own, so the concatenation is exactly the set lifted in one go, in the
+    keypoints-first order, at every size."""
+    ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
+    rng = np.random.default_rng(1)
+    pixels = np.stack([rng.integers(20, 140, 30), rng.integers(20, 100, 30)], 1).astype(np.float32)
+    corr = Correspondences(pixels, pixels, np.ones((30, 3), np.float32), np.ones(30, bool), np.eye(4),
+                           np.arange(30), np.arange(30), np.ones(30, np.float32))
+    motion = torch.tensor(se3_exp(np.array([0.01, -0.02, 0.005, 0.004, 0.0, -0.003])), dtype=torch.float32)
+    term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], max_keypoint_patches=12))
+    for depth_motion in (None, motion):
+        split = term._prepare_patches(ref, corr, 80, [3, 5], depth_motion)
+        margin = 5 // 2 * term.cfg.patch_stride + term.cfg.normal_step + 1
+        u, v, taken = term._keypoint_centres(ref, corr, 80, margin)
+        cu, cv = _steepest_in_cells(textured_depth_slope(ref, margin), 80 - taken, margin)
+        count, together = term._lift_patches(ref, torch.cat([u, cu[:80 - taken]]), torch.cat([v, cv[:80 - taken]]),
+                                             [3, 5], depth_motion)
+        assert len(split) == 2 and count > 40
+        for mine, theirs in zip(split, together):
+            assert mine.keys() == theirs.keys()
+            for key in mine:
+                assert torch.equal(mine[key], theirs[key]), key
+
+
+def test_kept_cell_patches_stay_as_lifted():
+    """A frame's patches gain their visibility tests at the poses tried; the cells' patches kept
+    for the next frames of that reference do not, and another depth motion lifts its own."""
+    frame, context, _ = warping_context("tum_case_1")
+    term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], n_patches=64, gn_patches=64, max_keypoint_patches=16))
+    for correspondences in (context.correspondences, None):  # keypoint and cell patches, then cells only
+        context.correspondences = correspondences
+        assert term.prepare(frame, context)
+        term.losses(context.reference_pose)
+        assert "consistent" in term._patches[0]
+        kept = [patches for _, patches in term._cells.values()]
+        assert kept and all("consistent" not in patch for patches in kept for patch in patches)
+    before = len(term._cells)
+    context.reference_depth_motion = torch.tensor(se3_exp(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0])), dtype=torch.float32)
+    assert term.prepare(frame, context)
+    assert len(term._cells) == before + 1
 
 
 def test_a_term_reused_for_a_new_reference_takes_that_references_patches():
@@ -444,16 +489,16 @@ def test_a_term_reused_for_a_new_reference_takes_that_references_patches():
             assert torch.equal(mine["measured_points"], theirs["measured_points"])
 
 
-def test_grid_centres_kept_per_reference_follow_the_count_asked_for():
-    """The cells' picks are kept per reference and centre count: asked for 32 centres after 64
-    (fewer keypoints left more of the budget), a term gives the coarser grid a fresh term gives."""
+def test_grid_cells_kept_per_reference_follow_the_count_asked_for():
+    """The cells' patches are kept per reference and count: asked for 32 after 64 (fewer
+    keypoints left more of the budget), a term gives the coarser grid a fresh term gives."""
     ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
     reused = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))
     for count in (64, 32, 64):
-        mine = reused._patch_centres(ref, None, count, margin=4)
-        theirs = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._patch_centres(ref, None, count, margin=4)
-        assert all(torch.equal(a, b) for a, b in zip(mine, theirs))
-        assert count // 2 <= len(mine[0]) <= count
+        mine = reused._cell_patches(ref, count, 4, [3], None)
+        theirs = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._cell_patches(ref, count, 4, [3], None)
+        assert mine[0] == theirs[0] and count // 3 <= mine[0] <= count
+        assert all(torch.equal(mine[1][0][key], theirs[1][0][key]) for key in mine[1][0])
 
 
 def test_refinement_solves_its_own_denser_patch_set():

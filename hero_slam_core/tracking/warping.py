@@ -46,6 +46,7 @@ _GRAZING_COSINE = 0.15  # patches seen this obliquely in the reference have unre
 # SSIM constants for depth relative to the patch centre: 1 % structure is ignored, since depth
 # noise (~0.3 % of depth) has no structure worth matching; the mean (plane offset) is what counts.
 _DEPTH_C1, _DEPTH_C2 = 1e-4, 1e-4
+_PATCH_AXIS = {"plane_points": 1, "measured_points": 1}  # (3, N, P) patch tensors; the others are (N, ...)
 
 
 def pixel_grid(u: torch.Tensor, v: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -130,11 +131,11 @@ class WarpingTerm(TrackingTerm):
         self.cfg = cfg
         self.enabled = set(cfg.losses)
         self._ready = False
-        self._slope_frame: DeviceFrame | None = None  # the reference whose slope maps are kept
+        self._cell_frame: DeviceFrame | None = None  # the reference whose slope maps and cells are kept
         self._slopes: dict[int, torch.Tensor] = {}  # by margin (the patch sets' sizes differ)
-        # The cells' steepest pixels by (margin, count): with the keypoint patches capped, the
-        # count is the same on most frames of a reference (0.4-0.5 ms of a frame's 2.2 ms prepare).
-        self._cell_picks: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        # The grid cells' patches by margin, count, sizes and the reference's depth motion: with
+        # the keypoint patches capped, the count is the same on most frames of a reference.
+        self._cells: dict[tuple, tuple[int, list[dict[str, torch.Tensor]]]] = {}
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -180,55 +181,77 @@ class WarpingTerm(TrackingTerm):
         self._ready = self._kp is not None or bool(self._patches)
         return self._ready
 
-    def _patch_centres(self, ref: DeviceFrame, corr, count: int, margin: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Verified keypoints first (textured and matched; at most ``max_keypoint_patches``,
-        taken evenly from their list), then the pixel of steepest grey-level slope in each cell
-        of a grid (spread over the image, and where alignment has something to hold on to; in a
-        cell without texture it is still a depth measurement)."""
-        h, w = ref.depth.shape
+    def _keypoint_centres(self, ref: DeviceFrame, corr, count: int, margin: int
+                          ) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """Verified keypoints as patch centres (textured and matched; at most
+        ``max_keypoint_patches`` and ``count``, taken evenly from their list) that lie ``margin``
+        inside the image, and how many were taken before that test (what they cost of the budget)."""
         device = ref.depth.device
-        us, vs = [], []
-        if corr is not None:
-            pixels = corr.ref_pixels[corr.inliers]
-            cap = self.cfg.max_keypoint_patches
-            if cap is not None and len(pixels) > cap:
-                pixels = pixels[np.linspace(0, len(pixels) - 1, cap).round().astype(np.int64)]
-            px = torch.from_numpy(pixels).to(device).round().long()
-            us.append(px[:, 0])
-            vs.append(px[:, 1])
-        n_more = max(0, count - sum(len(u) for u in us))
-        if n_more:
-            if self._slope_frame is not ref:
-                self._slope_frame, self._slopes, self._cell_picks = ref, {}, {}
-            if (margin, n_more) not in self._cell_picks:
-                if margin not in self._slopes:
-                    self._slopes[margin] = textured_depth_slope(ref, margin)
-                self._cell_picks[margin, n_more] = _steepest_in_cells(self._slopes[margin], n_more, margin)
-            u, v = self._cell_picks[margin, n_more]
-            us.append(u)
-            vs.append(v)
-        u, v = torch.cat(us)[:count], torch.cat(vs)[:count]
+        if corr is None:
+            empty = torch.zeros(0, dtype=torch.long, device=device)
+            return empty, empty, 0
+        h, w = ref.depth.shape
+        pixels = corr.ref_pixels[corr.inliers]
+        cap = self.cfg.max_keypoint_patches
+        if cap is not None and len(pixels) > cap:
+            pixels = pixels[np.linspace(0, len(pixels) - 1, cap).round().astype(np.int64)]
+        pixels = pixels[:count]
+        px = torch.from_numpy(pixels).to(device).round().long()
+        u, v = px[:, 0], px[:, 1]
         inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
-        return u[inside], v[inside]
+        return u[inside], v[inside], len(pixels)
+
+    def _cell_patches(self, ref: DeviceFrame, count: int, margin: int, sizes: list[int],
+                      depth_motion: torch.Tensor | None) -> tuple[int, list[dict[str, torch.Tensor]]]:
+        """Patches around the pixel of steepest grey-level slope in each cell of a grid (spread
+        over the image, and where alignment has something to hold on to; in a cell without
+        texture it is still a depth measurement), at most ``count``. They depend on the
+        reference alone, and frame-to-keyframe tracking keeps one reference for many frames, so
+        they are lifted once per reference, count, sizes and depth motion (0.3 of a feature_metric
+        frame's 2.9 ms of patch preparation: lifting the few keypoint patches costs as many tensor
+        operations as lifting all)."""
+        if self._cell_frame is not ref:
+            self._cell_frame, self._slopes, self._cells = ref, {}, {}
+        key = (margin, count, tuple(sizes), None if depth_motion is None else tuple(depth_motion.flatten().tolist()))
+        if key not in self._cells:
+            if margin not in self._slopes:
+                self._slopes[margin] = textured_depth_slope(ref, margin)
+            u, v = _steepest_in_cells(self._slopes[margin], count, margin)
+            self._cells[key] = self._lift_patches(ref, u[:count], v[:count], sizes, depth_motion)
+        return self._cells[key]
 
     def _prepare_patches(
         self, ref: DeviceFrame, corr, count: int, sizes: list[int], depth_motion: torch.Tensor | None = None,
     ) -> list[dict[str, torch.Tensor]]:
-        """``count`` patches of each size (samples ``patch_stride`` pixels apart) around the same
-        centres, lifted onto their depth planes; none with too few usable centres. With the
-        reference's ``depth_motion`` the planes and measured points, lifted in its depth camera,
-        are moved into its colour camera (whose pose the reference's is), and the plane points
-        are those on the colour pixels' rays."""
+        """``count`` patches of each size (samples ``patch_stride`` pixels apart): verified
+        keypoints first, then grid cells; none with too few usable centres."""
+        margin = max(sizes) // 2 * self.cfg.patch_stride + self.cfg.normal_step + 1
+        u, v, taken = self._keypoint_centres(ref, corr, count, margin)
+        parts = [self._lift_patches(ref, u, v, sizes, depth_motion)] if len(u) else []
+        if count > taken:
+            parts.append(self._cell_patches(ref, count - taken, margin, sizes, depth_motion))
+        if sum(n for n, _ in parts) < _MIN_PATCHES:
+            return []
+        # New dicts: a frame's patches gain their visibility tests, which the kept ones must not.
+        return [{key: torch.cat([patches[i][key] for _, patches in parts], dim=_PATCH_AXIS.get(key, 0))
+                 if len(parts) > 1 else parts[0][1][i][key] for key in parts[0][1][i]}
+                for i in range(len(sizes))]
+
+    def _lift_patches(self, ref: DeviceFrame, u: torch.Tensor, v: torch.Tensor, sizes: list[int],
+                      depth_motion: torch.Tensor | None) -> tuple[int, list[dict[str, torch.Tensor]]]:
+        """Patches of each size around centres (u, v), lifted onto their depth planes: those
+        with valid normals and depth that face the camera, and how many. With the reference's
+        ``depth_motion`` the planes and measured points, lifted in its depth camera, are moved
+        into its colour camera (whose pose the reference's is), and the plane points are those
+        on the colour pixels' rays. Each patch is computed on its own, so patches lifted apart
+        and concatenated equal those lifted together."""
         stride = self.cfg.patch_stride
-        u, v = self._patch_centres(ref, corr, count, max(sizes) // 2 * stride + self.cfg.normal_step + 1)
         normal, ok = depth_normals(ref, u, v, self.cfg.normal_step)
         centre_z = ref.depth[v, u]
         centre_dir = pixel_directions(ref.camera, u.float(), v.float())
         facing = -(normal * centre_dir).sum(-1) / torch.linalg.vector_norm(centre_dir, dim=-1)
         ok = ok & (centre_z > 0) & (facing > _GRAZING_COSINE)
         u, v, normal, centre_z, centre_dir = u[ok], v[ok], normal[ok], centre_z[ok], centre_dir[ok]
-        if len(u) < _MIN_PATCHES:
-            return []
         plane_d = (normal * centre_dir * centre_z[:, None]).sum(-1)  # n . X = d, X the centre point
         if depth_motion is not None:  # the plane n . X = d in the colour camera: n' = R n, d' = d + n' . t
             rotation, translation = depth_motion[:3, :3], depth_motion[:3, 3]
@@ -254,7 +277,7 @@ class WarpingTerm(TrackingTerm):
                 "intensity_centred": intensity - intensity.mean(1, keepdim=True),
                 "scale": centre_z,
             })
-        return patches
+        return len(u), patches
 
     # ------------------------------------------------------------------- losses
     def _refresh_visibility(self, pose: np.ndarray) -> None:
