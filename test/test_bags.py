@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import sqlite3
+import struct
 from pathlib import Path
 
 import cv2
@@ -32,7 +34,7 @@ from hero_slam_core.datasets.scannet import ScanNetSequence
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
 from hero_slam_core.datasets.tum import TumSequence
 from hero_slam_core.errors import DatasetError, UserError
-from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.io import read_tum_trajectory, rvl
 from hero_slam_core.io.message_fields import (
     camera_from_info,
     depth_to_metres,
@@ -332,15 +334,15 @@ def test_bad_bags_give_clear_errors(room, tmp_path, capsys):
 
 
 def test_a_bag_of_compressed_topics_reads_as_its_raw_frames(room, tmp_path, caplog):
-    """image_transport's compressed colour (PNG of BGR) and compressedDepth (PNG of 16UC1 behind
-    the 12-byte header) in place of the raw topics (mapped with --bag-topics): the same frames,
+    """image_transport's compressed colour (PNG of BGR) and compressedDepth (PNG or RVL of 16UC1
+    behind the 12-byte header) in place of the raw topics (mapped with --bag-topics): the same frames,
     bit for bit; a compressed frame of the wrong size costs that frame only, naming it."""
     raw, bag = tmp_path / "raw", tmp_path / "compressed"
     convert_sequence(room, raw, progress=False)
     kind = TYPESTORE.types[COMPRESSED_IMAGE]
     topics = {BagTopics().color: "/camera/color/image_raw/compressed",
               BagTopics().depth: "/camera/depth/image_raw/compressedDepth"}
-    colour_count = 0
+    colour_count, depth_count = 0, itertools.count()
     with Reader(raw) as reader, Writer(bag, version=9) as writer:
         out = {}
         for c in reader.connections:
@@ -357,7 +359,12 @@ def test_a_bag_of_compressed_topics_reads_as_its_raw_frames(room, tmp_path, capl
                         pixels = pixels[:-1]  # one row short
                     encoded = cv2.imencode(".png", np.ascontiguousarray(pixels[..., ::-1]))[1]
                     msg = kind(header=msg.header, format="rgb8; png compressed bgr8", data=encoded.reshape(-1))
-                else:
+                elif next(depth_count) % 2:  # compressedDepth's two layouts, in turn: RVL (width, height, stream) ...
+                    units = pixels.view(np.uint16)[..., 0]
+                    stream = struct.pack("<II", msg.width, msg.height) + rvl.encode(units)
+                    msg = kind(header=msg.header, format="16UC1; compressedDepth rvl",
+                               data=np.frombuffer(bytes(12) + stream, np.uint8))
+                else:  # ... and PNG
                     encoded = cv2.imencode(".png", pixels.view(np.uint16)[..., 0])[1]
                     msg = kind(header=msg.header, format="16UC1; compressedDepth png",
                                data=np.concatenate([np.zeros(12, np.uint8), encoded.reshape(-1)]))

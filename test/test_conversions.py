@@ -17,6 +17,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from hero_slam_core.geometry import PinholeCamera, se3_exp
+from hero_slam_core.io import rvl
 from hero_slam_ros import conversions as conv
 from hero_slam_ros import mesh_markers as mesh
 from hero_slam_ros.conversions import MessageError
@@ -130,8 +131,38 @@ def test_compressed_depth_decodes_millimetres_and_quantised_inverse_depth():
     np.testing.assert_allclose(depth[metres > 0], metres[metres > 0], rtol=metres.max() / a * 1.5)  # quantisation
 
 
+def rvl_depth(stored: np.ndarray, fmt: str, header: bytes = bytes(12)) -> CompressedImage:
+    """compressedDepth's RVL layout: the 12-byte header, width and height (uint32), the RVL stream."""
+    h, w = stored.shape
+    return CompressedImage(header=Header(stamp=STAMP), format=fmt,
+                           data=header + struct.pack("<II", w, h) + rvl.encode(stored))
+
+
+def test_rvl_compressed_depth_decodes_millimetres_and_quantised_inverse_depth():
+    """As the PNG layout: 16UC1 millimetres exactly; 32FC1 as quantised inverse depth, 0 missing."""
+    mm = np.array([[1000, 1234, 0], [4500, 1, 500]], dtype=np.uint16)
+    depth, invalid = conv.compressed_depth_to_metres(rvl_depth(mm, "16UC1; compressedDepth rvl"))
+    np.testing.assert_allclose(depth, mm / 1000.0, rtol=1e-6)
+    assert invalid == 0 and depth.shape == (2, 3)
+    header, a, b = inverse_depth_header()
+    metres = np.array([[0.5, 1.0, 2.0], [4.0, 9.0, 0.0]], dtype=np.float32)
+    stored = np.where(metres > 0, a / np.maximum(metres, 1e-6) + b, 0).astype(np.uint16)
+    png, _ = conv.compressed_depth_to_metres(compressed(stored, "32FC1; compressedDepth png", header=header))
+    packed, _ = conv.compressed_depth_to_metres(rvl_depth(stored, "32FC1; compressedDepth rvl", header))
+    np.testing.assert_array_equal(packed, png)
+    assert packed[1, 2] == 0
+    # The older format with no compression named is PNG, as the transport reads it.
+    older, _ = conv.compressed_depth_to_metres(compressed(mm, "16UC1; compressedDepth", header=bytes(12)))
+    np.testing.assert_array_equal(older, depth)
+
+
 @pytest.mark.parametrize("message, match", [
-    (lambda: compressed(np.zeros((2, 2), np.uint16), "16UC1; compressedDepth rvl", header=bytes(12)), "RVL"),
+    (lambda: rvl_depth(np.zeros((2, 0), np.uint16), "16UC1; compressedDepth rvl"), "reports size 0x2"),
+    (lambda: CompressedImage(format="16UC1; compressedDepth rvl", data=bytes(16)), "no size"),
+    (lambda: CompressedImage(format="16UC1; compressedDepth rvl", data=bytes(12) + struct.pack("<II", 3, 2)
+                             + rvl.encode(np.ones(4, np.uint16))), "RVL compressed depth image 3x2: RVL stream ends"),
+    (lambda: compressed(np.zeros((2, 2), np.uint16), "16UC1; compressedDepth zstd", header=bytes(12)),
+     "unknown compression"),
     (lambda: CompressedImage(format="16UC1; compressedDepth png", data=bytes(12)), "no image after the 12-byte"),
     (lambda: CompressedImage(format="16UC1; compressedDepth png", data=bytes(40)), "cannot decode the compressed"),
     (lambda: compressed(np.zeros((2, 2), np.uint8), "mono8; compressedDepth png", header=bytes(12)),

@@ -12,6 +12,7 @@ import math
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -49,7 +50,7 @@ from terminal import hang_up_after, start_in_terminal
 from hero_slam_core.config import config_path
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
 from hero_slam_core.geometry import PinholeCamera
-from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.io import read_tum_trajectory, rvl
 from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
@@ -276,7 +277,8 @@ def test_an_image_too_thin_to_bin_is_warned_about_and_the_next_good_frame_is_tra
 def test_compressed_transport_tracks_png_colour_and_compressed_depth_to_ground_truth(context, room):
     """image_transport: compressed, with color/image remapped as a driver's topic: the tracker
     subscribes <remapped>/compressed and depth/image/compressedDepth (PNG colour as BGR, 16UC1
-    millimetres behind compressedDepth's 12-byte header) and tracks them as raw frames."""
+    millimetres behind compressedDepth's 12-byte header, PNG and RVL in turn) and tracks them as
+    raw frames."""
     rclpy.init(context=context, args=["--ros-args", "-r", "color/image:=/camera/color/image_raw"])
     graph = Graph(context, image_transport="compressed")
     try:
@@ -303,8 +305,13 @@ def compressed_frames_tracked(graph: Graph, room) -> None:
         mm = np.rint(frame.depth * 1000).astype(np.uint16)
         color_pub.publish(CompressedImage(header=Header(stamp=stamp), format="rgb8; png compressed bgr8",
                                           data=cv2.imencode(".png", bgr)[1].tobytes()))
-        depth_pub.publish(CompressedImage(header=Header(stamp=stamp), format="16UC1; compressedDepth png",
-                                          data=bytes(12) + cv2.imencode(".png", mm)[1].tobytes()))
+        if k % 2:  # compressed_depth_image_transport's other format: width, height, then the RVL stream
+            depth = CompressedImage(header=Header(stamp=stamp), format="16UC1; compressedDepth rvl",
+                                    data=bytes(12) + struct.pack("<II", *mm.shape[::-1]) + rvl.encode(mm))
+        else:
+            depth = CompressedImage(header=Header(stamp=stamp), format="16UC1; compressedDepth png",
+                                    data=bytes(12) + cv2.imencode(".png", mm)[1].tobytes())
+        depth_pub.publish(depth)
         graph.spin_until(lambda: graph.tracker.counters["depth"] > k, "the tracker to receive a frame")
     n = len(room) - 1
     graph.spin_until(lambda: len(graph.received["odometry"]) == n, "the odometry of every frame", timeout=30)

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..binning import bin_colour, bin_depth
 from ..geometry import PinholeCamera, quaternion_to_rotation
+from . import rvl
 
 
 class MessageError(ValueError):
@@ -88,8 +89,10 @@ def _rgb_floats(pixels: np.ndarray, conversion: int | None) -> np.ndarray:
 _DECODED_TO_RGB = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}
 # compressed_depth_image_transport's "compressedDepth": a 12-byte header (int32 format, float32
 # quantisation parameters A and B) before a PNG of the depth (16-bit encodings: the stored units)
-# or of the quantised inverse depth (32FC1: v = A / z + B, 0 for none).
+# or of the quantised inverse depth (32FC1: v = A / z + B, 0 for none); or, for ``rvl``, the
+# image's width and height (uint32) and its RVL stream (:mod:`.rvl`).
 _DEPTH_HEADER = np.dtype([("format", "<i4"), ("a", "<f4"), ("b", "<f4")])
+_MAX_RVL_PIXELS = 1 << 28  # a larger size read from an RVL image is corrupt data (16k x 16k)
 
 
 def compressed_to_rgb(msg) -> np.ndarray:
@@ -103,21 +106,21 @@ def compressed_to_rgb(msg) -> np.ndarray:
 
 
 def compressed_depth_to_metres(msg, depth_scale: float | None = None) -> tuple[np.ndarray, int]:
-    """sensor_msgs/CompressedImage of compressed_depth_image_transport (``compressedDepth``, PNG)
-    -> (float32 (H, W) metres, number of invalid pixels set to 0), as :func:`depth_to_metres`."""
+    """sensor_msgs/CompressedImage of compressed_depth_image_transport (``compressedDepth``, PNG
+    or RVL) -> (float32 (H, W) metres, number of invalid pixels set to 0), as :func:`depth_to_metres`."""
     encoding, _, compression = msg.format.partition(";")
     encoding = encoding.strip()
     if encoding not in _DEPTH_ENCODINGS:
         raise _unsupported(encoding, "compressed depth", _DEPTH_ENCODINGS)
-    if "rvl" in compression:
-        raise MessageError(f"compressed depth format '{msg.format}': RVL is not supported (publish png: the "
-                           "publisher's format parameter)")
     data = bytes(msg.data)
     if len(data) <= _DEPTH_HEADER.itemsize:
         raise MessageError(f"compressed depth image has {len(data)} bytes: no image after the "
                            f"{_DEPTH_HEADER.itemsize}-byte compressedDepth header")
     header = np.frombuffer(data[: _DEPTH_HEADER.itemsize], _DEPTH_HEADER)[0]
-    stored = _decode(data[_DEPTH_HEADER.itemsize :], "depth", msg.format)
+    if _depth_codec(compression, msg.format) == "rvl":
+        stored = _decode_rvl(data[_DEPTH_HEADER.itemsize :], msg.format)
+    else:
+        stored = _decode(data[_DEPTH_HEADER.itemsize :], "depth", msg.format)
     if stored.ndim != 2 or stored.dtype != np.uint16:
         raise MessageError(f"compressed depth image decodes to {stored.dtype} with shape {stored.shape}, not "
                            f"16-bit single-channel ('{msg.format}')")
@@ -128,6 +131,31 @@ def compressed_depth_to_metres(msg, depth_scale: float | None = None) -> tuple[n
         depth = stored.astype(np.float32)
     depth *= np.float32(_metres_per_unit(encoding, depth_scale))
     return _zero_invalid(depth)
+
+
+def _depth_codec(compression: str, fmt: str) -> str:
+    """'png' or 'rvl' by the format's text after ';', as compressed_depth_image_transport reads it
+    (none, or a bare ``compressedDepth``, is its older PNG-only format)."""
+    if "compressedDepth rvl" in compression:
+        return "rvl"
+    if not compression or "compressedDepth png" in compression or (
+        "compressedDepth" in compression and "compressedDepth " not in compression
+    ):
+        return "png"
+    raise MessageError(f"compressed depth format '{fmt}': unknown compression (expected compressedDepth png or rvl)")
+
+
+def _decode_rvl(payload: bytes, fmt: str) -> np.ndarray:
+    """uint32 width and height (little-endian) before the RVL stream -> (H, W) uint16."""
+    if len(payload) < 8:
+        raise MessageError(f"RVL compressed depth image has {len(payload)} bytes after its header: no size")
+    width, height = (int(n) for n in np.frombuffer(payload[:8], "<u4"))
+    if not 0 < width * height <= _MAX_RVL_PIXELS:
+        raise MessageError(f"RVL compressed depth image reports size {width}x{height} ('{fmt}')")
+    try:
+        return rvl.decode(payload[8:], width * height).reshape(height, width)
+    except rvl.RvlError as error:
+        raise MessageError(f"cannot decode the RVL compressed depth image {width}x{height}: {error}") from None
 
 
 def _decode(data, kind: str, fmt: str) -> np.ndarray:
