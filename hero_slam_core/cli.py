@@ -117,6 +117,14 @@ def _parser() -> argparse.ArgumentParser:
                       help="topic names other than the defaults (color, depth, camera_info, ground_truth, tf, tf_static)")
     conv.add_argument("--raw-images", action="store_true",
                       help="the images as recorded, with the distortion in camera_info's D (default: undistorted, D = 0)")
+    conv.add_argument("--image-transport", choices=("raw", "compressed"), default="raw",
+                      help="compressed: images on image_transport's <colour>/compressed and <depth>/compressedDepth "
+                           "topics, as a driver's bag often carries them")
+    conv.add_argument("--colour-codec", choices=("jpeg", "png"), default="jpeg",
+                      help="--image-transport compressed: the colour images' codec")
+    conv.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="--colour-codec jpeg: quality, 1-100")
+    conv.add_argument("--depth-codec", choices=("png", "rvl"), default="png",
+                      help="--image-transport compressed: compressedDepth's codec")
     conv.add_argument("--overwrite", action="store_true", help="replace an existing BAG (once the new one is complete)")
     conv.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -186,15 +194,19 @@ def _run(args: argparse.Namespace, dataset: str, path: Path, out: Path, cfg: Sla
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from .bags.convert import convert_sequence
+    from .bags.convert import CompressedImages, convert_sequence
     from .bags.layout import BagTopics
 
+    compressed = None
+    if args.image_transport == "compressed":
+        compressed = CompressedImages(args.colour_codec, args.jpeg_quality, args.depth_codec)
+        compressed.check()  # before the dataset is opened and scanned
     sequence = open_dataset(args.kind, args.path, interval=args.interval, camera=args.camera)
     source = {"dataset": args.kind, "source_path": str(args.path.resolve()), "interval": str(args.interval)}
     summary = convert_sequence(sequence, args.out, storage=args.storage, depth_encoding=args.depth_encoding,
                                start_s=args.start, end_s=args.end, topics=BagTopics.parse(args.topics),
                                source=source, overwrite=args.overwrite, progress=not args.quiet,
-                               raw_images=args.raw_images)
+                               raw_images=args.raw_images, compressed=compressed)
     print(summary)
     return 0
 

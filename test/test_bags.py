@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import shutil
 import sqlite3
 import struct
@@ -18,7 +19,12 @@ from rosbags.rosbag2.metadata import QosDurability, QosReliability
 
 from hero_slam_core import cli
 from hero_slam_core.bags import messages
-from hero_slam_core.bags.convert import OPTICAL_IN_LINK, convert_sequence
+from hero_slam_core.bags.convert import (
+    OPTICAL_IN_LINK,
+    CompressedImages,
+    _size,
+    convert_sequence,
+)
 from hero_slam_core.bags.layout import (
     CAMERA_INFO,
     COMPRESSED_IMAGE,
@@ -379,6 +385,54 @@ def test_a_bag_of_compressed_topics_reads_as_its_raw_frames(room, tmp_path, capl
     with pytest.raises(DatasetError, match=r"frame 2 \(t=.*\): the colour image is 160x119 but camera_info says "
                                             r"160x120"):
         packed[2]
+
+
+@pytest.mark.parametrize("encoding, codecs", [
+    ("16UC1", CompressedImages("png", 95, "rvl")),  # lossless both
+    ("16UC1", CompressedImages("jpeg", 90, "png")),
+    ("32FC1", CompressedImages("png", 95, "rvl")),  # quantised inverse depth
+])
+def test_a_compressed_conversion_reads_back_as_its_raw_one(room, tmp_path, caplog, encoding, codecs):
+    """--image-transport compressed: the images on <colour>/compressed and <depth>/compressedDepth
+    (CompressedImage, formats as image_transport writes them); reading the bag with the default
+    topics finds those forms (a driver's bag often has nothing else) and gives the raw bag's
+    frames: exactly where both codecs are lossless, JPEG colour within its loss, 32FC1's
+    inverse depth within its quantisation."""
+    raw, packed = tmp_path / "raw", tmp_path / "packed"
+    convert_sequence(room, raw, depth_encoding=encoding, progress=False)
+    convert_sequence(room, packed, depth_encoding=encoding, progress=False, compressed=codecs)
+    got = read_back(packed)
+    topics = BagTopics()
+    assert topics.color not in got and topics.depth not in got
+    colour, depth = got[topics.color + "/compressed"][0][1], got[topics.depth + "/compressedDepth"][0][1]
+    assert colour.format == f"rgb8; {codecs.colour} compressed bgr8"
+    assert depth.format == f"{encoding}; compressedDepth {codecs.depth}"
+    with caplog.at_level(logging.INFO):
+        plain, frames = BagSequence(raw), BagSequence(packed)
+    assert "reading its image_transport form /camera/color/image_raw/compressed" in caplog.text
+    assert len(frames) == len(plain) and frames.camera == plain.camera
+    for i in (0, 5, len(plain) - 1):
+        a, b = plain[i], frames[i]
+        if codecs.colour == "png":
+            np.testing.assert_array_equal(b.color, a.color)
+        else:  # JPEG of the room's sensor noise: 5-6 levels off on average (RGB and BGR swapped: 22)
+            assert np.abs(b.color - a.color).mean() < 8 / 255
+        if encoding == "16UC1":
+            np.testing.assert_array_equal(b.depth, a.depth)
+        else:  # one quantisation step of v = A / z + B at z: z^2 / A
+            step = a.depth**2 / (100 * 101)
+            assert np.all(np.abs(b.depth - a.depth) <= step + 1e-6) and np.array_equal(b.depth > 0, a.depth > 0)
+    if codecs.colour == "jpeg":
+        assert _size(packed) < 0.5 * _size(raw)
+
+
+def test_unknown_codecs_are_refused_before_anything_is_written(room, tmp_path):
+    for codecs, match in ((CompressedImages("webp"), "unknown colour codec 'webp'"),
+                          (CompressedImages(depth="zstd"), "unknown depth codec 'zstd'"),
+                          (CompressedImages(jpeg_quality=0), r"JPEG quality must lie in \[1, 100\], got 0")):
+        with pytest.raises(UserError, match=match):
+            convert_sequence(room, tmp_path / "bag", progress=False, compressed=codecs)
+    assert not list(tmp_path.iterdir())
 
 
 def test_a_corrupt_message_or_a_bad_image_costs_its_frame_only(room, tmp_path, caplog):

@@ -8,8 +8,11 @@ camera_link -> camera_color_optical_frame (REP 103). The images are the dataset 
 frames: undistorted, so camera_info's D is zero, or with ``raw_images`` the images as recorded
 and camera_info carrying the dataset's distortion (as a camera driver publishes them, for
 consumers that undistort: the tracker node, ``run --dataset bag``); the depth registered to the
-colour image either way (one frame id for both). The bag is written under a temporary name and
-renamed when complete, so an interrupted conversion leaves nothing behind.
+colour image either way (one frame id for both). With ``compressed`` the images are written as
+image_transport's compressed publishers send them (``<colour topic>/compressed``: JPEG or PNG;
+``<depth topic>/compressedDepth``: PNG or RVL), the form drivers' bags often carry. The bag is
+written under a temporary name and renamed when complete, so an interrupted conversion leaves
+nothing behind.
 """
 
 from __future__ import annotations
@@ -26,12 +29,19 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from ..datasets.base import RGBDSequence
 from ..errors import DatasetError, UserError
+from ..io.message_fields import (
+    COLOUR_CODECS,
+    DEPTH_CODECS,
+    compressed_colour_fields,
+    compressed_depth_fields,
+)
 from ..timestamps import seconds_to_ns
 from . import messages
 from .layout import (
     CAMERA_INFO,
     CAMERA_LINK,
     COLOR_FRAME,
+    COMPRESSED_IMAGE,
     GROUND_TRUTH_FRAME,
     IMAGE,
     METADATA_PREFIX,
@@ -49,6 +59,24 @@ STORAGES = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}
 DEPTH_ENCODINGS = ("16UC1", "32FC1")
 # camera_link (x forward, y left, z up) -> optical frame (z forward, x right, y down), REP 103.
 OPTICAL_IN_LINK = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class CompressedImages:
+    """Images as image_transport's compressed publishers write them (their parameters' defaults)."""
+
+    colour: str = "jpeg"  # jpeg | png
+    jpeg_quality: int = 95
+    depth: str = "png"  # png | rvl
+
+    def check(self) -> None:
+        """A UserError naming a codec or quality the publishers do not offer."""
+        if self.colour not in COLOUR_CODECS:
+            raise UserError(f"unknown colour codec '{self.colour}' (choose from {', '.join(COLOUR_CODECS)})")
+        if self.depth not in DEPTH_CODECS:
+            raise UserError(f"unknown depth codec '{self.depth}' (choose from {', '.join(DEPTH_CODECS)})")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise UserError(f"JPEG quality must lie in [1, 100], got {self.jpeg_quality}")
 
 
 @dataclass
@@ -106,13 +134,15 @@ def convert_sequence(
     overwrite: bool = False,
     progress: bool = True,
     raw_images: bool = False,
+    compressed: CompressedImages | None = None,
 ) -> ConversionSummary:
     """Write ``sequence`` (frames ``start_s`` to ``end_s`` seconds after its first) as a rosbag2 at ``out``.
 
     ``source`` goes into the bag's custom metadata (prefixed ``hero_slam.``) next to the
-    converter version; ``raw_images``: the images as recorded, the distortion in camera_info.
-    Raises UserError for an existing ``out`` (unless ``overwrite``), an unknown storage or depth
-    encoding, or an empty selection.
+    converter version; ``raw_images``: the images as recorded, the distortion in camera_info;
+    ``compressed``: the images on image_transport's compressed topics instead of raw ones.
+    Raises UserError for an existing ``out`` (unless ``overwrite``), an unknown storage, depth
+    encoding or codec, or an empty selection.
     """
     from tqdm import tqdm
 
@@ -120,6 +150,8 @@ def convert_sequence(
         raise UserError(f"unknown storage '{storage}' (choose from {', '.join(STORAGES)})")
     if depth_encoding not in DEPTH_ENCODINGS:
         raise UserError(f"unknown depth encoding '{depth_encoding}' (choose from {', '.join(DEPTH_ENCODINGS)})")
+    if compressed is not None:
+        compressed.check()
     out = Path(out)
     if out.exists() and not overwrite:
         raise UserError(f"{out} exists: choose another --out or pass --overwrite")
@@ -139,6 +171,8 @@ def convert_sequence(
         with Writer(partial, version=9, storage_plugin=STORAGES[storage]) as writer:
             meta = {"converter_version": converter_version(), "depth_encoding": depth_encoding,
                     "images": "raw" if raw_images else "undistorted", "start_s": repr(start_s),
+                    "image_transport": "raw" if compressed is None else
+                    f"compressed ({compressed.colour}, compressedDepth {compressed.depth})",
                     **({"end_s": repr(end_s)} if end_s is not None else {}), **(source or {})}
             for key, value in meta.items():
                 writer.set_custom_data(METADATA_PREFIX + key, str(value))
@@ -148,9 +182,14 @@ def convert_sequence(
                 counts[topic] = 0
                 return writer.add_connection(topic, msgtype, typestore=TYPESTORE, offered_qos_profiles=[qos])
 
+            if compressed is None:
+                image_topics = {"color": (topics.color, IMAGE), "depth": (topics.depth, IMAGE)}
+            else:  # image_transport's topic names
+                image_topics = {"color": (f"{topics.color}/compressed", COMPRESSED_IMAGE),
+                                "depth": (f"{topics.depth}/compressedDepth", COMPRESSED_IMAGE)}
             conns = {
-                "color": connection(topics.color, IMAGE, SENSOR_QOS),
-                "depth": connection(topics.depth, IMAGE, SENSOR_QOS),
+                "color": connection(*image_topics["color"], SENSOR_QOS),
+                "depth": connection(*image_topics["depth"], SENSOR_QOS),
                 "camera_info": connection(topics.camera_info, CAMERA_INFO, SENSOR_QOS),
                 "tf_static": connection(topics.tf_static, TF_MESSAGE, STATIC_QOS),
             }
@@ -171,10 +210,17 @@ def convert_sequence(
                 frame = sequence.load_raw(i) if raw_images else sequence[i]
                 ns = seconds_to_ns(float(frame.timestamp))
                 write("camera_info", messages.camera_info(camera, ns, COLOR_FRAME), CAMERA_INFO, ns)
-                write("color", messages.rgb_image(frame.color, ns, COLOR_FRAME), IMAGE, ns)
                 depth_ns = seconds_to_ns(float(frame.timestamp) + frame.depth_offset)  # its own stamp
-                write("depth", messages.depth_image(frame.depth, depth_ns, COLOR_FRAME, depth_encoding), IMAGE,
-                      depth_ns)
+                if compressed is None:
+                    write("color", messages.rgb_image(frame.color, ns, COLOR_FRAME), IMAGE, ns)
+                    write("depth", messages.depth_image(frame.depth, depth_ns, COLOR_FRAME, depth_encoding), IMAGE,
+                          depth_ns)
+                else:
+                    colour = compressed_colour_fields(frame.color, compressed.colour, compressed.jpeg_quality)
+                    depth = compressed_depth_fields(frame.depth, depth_encoding, compressed.depth)
+                    write("color", messages.compressed_image(colour, ns, COLOR_FRAME), COMPRESSED_IMAGE, ns)
+                    write("depth", messages.compressed_image(depth, depth_ns, COLOR_FRAME), COMPRESSED_IMAGE,
+                          depth_ns)
                 if has_truth:
                     write("ground_truth", messages.pose_stamped(frame.gt_pose, ns, WORLD_FRAME), POSE_STAMPED, ns)
                     write("tf", messages.tf_message(frame.gt_pose, ns, WORLD_FRAME, GROUND_TRUTH_FRAME), TF_MESSAGE,

@@ -13,6 +13,7 @@ _T = TYPESTORE.types
 Time = _T["builtin_interfaces/msg/Time"]
 Header = _T["std_msgs/msg/Header"]
 Image = _T["sensor_msgs/msg/Image"]
+CompressedImage = _T["sensor_msgs/msg/CompressedImage"]
 CameraInfo = _T["sensor_msgs/msg/CameraInfo"]
 RegionOfInterest = _T["sensor_msgs/msg/RegionOfInterest"]
 Point = _T["geometry_msgs/msg/Point"]
@@ -41,6 +42,12 @@ def rgb_image(color: np.ndarray, ns: int, frame_id: str):
 
 def depth_image(depth_m: np.ndarray, ns: int, frame_id: str, encoding: str):
     return Image(header=header(ns, frame_id), **depth_fields(depth_m, encoding))
+
+
+def compressed_image(fields: dict, ns: int, frame_id: str):
+    """A CompressedImage of :func:`~..io.message_fields.compressed_colour_fields` or
+    :func:`~..io.message_fields.compressed_depth_fields`."""
+    return CompressedImage(header=header(ns, frame_id), **fields)
 
 
 def camera_info(camera: PinholeCamera, ns: int, frame_id: str):

@@ -44,6 +44,7 @@ from .messages import stamp_ns
 log = logging.getLogger(__name__)
 
 SHIPPED_CONFIGS = ("tum", "replica", "scannet", "synthetic")
+_TRANSPORT_SUFFIXES = {"color": "compressed", "depth": "compressedDepth"}  # image_transport's topic names
 
 
 def open_bag(path: Path) -> Reader:
@@ -111,6 +112,13 @@ class BagSequence(UndistortingSequence):
         found = {c.topic: c for c in reader.connections}
         wanted = {"color": (self.topics.color, IMAGE), "depth": (self.topics.depth, IMAGE),
                   "camera_info": (self.topics.camera_info, CAMERA_INFO)}
+        for stream, suffix in _TRANSPORT_SUFFIXES.items():
+            # Drivers' bags often carry only image_transport's compressed form of an image topic.
+            topic = wanted[stream][0]
+            packed = found.get(f"{topic}/{suffix}")
+            if topic not in found and packed is not None and packed.msgtype == COMPRESSED_IMAGE:
+                log.info("%s: no %s; reading its image_transport form %s", self.root, topic, packed.topic)
+                wanted[stream] = (packed.topic, IMAGE)
         missing = [f"{stream} ({topic})" for stream, (topic, _) in wanted.items() if topic not in found]
         if missing:
             listing = ", ".join(f"{c.topic} [{c.msgtype}]" for c in reader.connections) or "none"

@@ -199,6 +199,7 @@ def _zero_invalid(depth: np.ndarray) -> tuple[np.ndarray, int]:
         depth[invalid] = 0.0
     return depth, count
 
+
 def _fields(pixels: np.ndarray, encoding: str) -> dict:
     """height, width, encoding, is_bigendian, step and data (contiguous uint8, little-endian)."""
     h, w = pixels.shape[:2]
@@ -232,6 +233,56 @@ def depth_fields(depth_m: np.ndarray, encoding: str = "16UC1", depth_scale: floa
         units = np.rint(units)
         units[~(np.isfinite(units) & (units > 0) & (units <= np.iinfo(np.uint16).max))] = 0
     return _fields(units.astype(np.dtype(dtype).newbyteorder("<")), encoding)
+
+
+COLOUR_CODECS = ("jpeg", "png")
+DEPTH_CODECS = ("png", "rvl")
+# compressed_depth_image_transport's publisher defaults for 32FC1's inverse depth.
+_DEPTH_MAX_M, _DEPTH_QUANTISATION = 10.0, 100.0
+
+
+def compressed_colour_fields(color: np.ndarray, codec: str = "jpeg", jpeg_quality: int = 95) -> dict:
+    """Float (H, W, 3) RGB in [0, 1] (or uint8) -> CompressedImage fields (format, data) as
+    image_transport's compressed publisher writes rgb8 images: BGR, JPEG or PNG."""
+    if codec not in COLOUR_CODECS:
+        raise ValueError(f"unknown colour codec '{codec}' (choose from {', '.join(COLOUR_CODECS)})")
+    rgb = rgb_fields(color)
+    bgr = cv2.cvtColor(rgb["data"].reshape(rgb["height"], rgb["width"], 3), cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if codec == "jpeg" else []
+    return {"format": f"rgb8; {codec} compressed bgr8", "data": _encoded(bgr, codec, params)}
+
+
+def compressed_depth_fields(depth_m: np.ndarray, encoding: str = "16UC1", codec: str = "png") -> dict:
+    """Float (H, W) metres -> CompressedImage fields as compressed_depth_image_transport's
+    publisher writes them: the 12-byte header, then a PNG or RVL stream of 16UC1's millimetres
+    or of 32FC1's quantised inverse depth (its defaults: depth_max 10 m, quantisation 100;
+    depths it cannot represent, beyond depth_max or nearer than about 0.15 m, become missing)."""
+    if codec not in DEPTH_CODECS:
+        raise ValueError(f"unknown depth codec '{codec}' (choose from {', '.join(DEPTH_CODECS)})")
+    if encoding == "16UC1":
+        fields = depth_fields(depth_m, "16UC1")
+        stored, a, b = fields["data"].view("<u2").reshape(fields["height"], fields["width"]), 0.0, 0.0
+    elif encoding == "32FC1":
+        depth = np.asarray(depth_m, dtype=np.float32)
+        a = _DEPTH_QUANTISATION * (_DEPTH_QUANTISATION + 1)
+        b = 1 - a / _DEPTH_MAX_M
+        inverse = np.divide(a, depth, out=np.zeros_like(depth), where=depth > 0) + b
+        stored = np.where((depth > 0) & (depth < _DEPTH_MAX_M) & (inverse < 65536), inverse, 0).astype(np.uint16)
+    else:
+        raise _unsupported(encoding, "depth", _DEPTH_ENCODINGS)
+    header = np.array([(0, a, b)], _DEPTH_HEADER).tobytes()
+    if codec == "rvl":
+        payload = np.array(stored.shape[::-1], "<u4").tobytes() + rvl.encode(stored)
+    else:
+        payload = _encoded(stored, "png", []).tobytes()
+    return {"format": f"{encoding}; compressedDepth {codec}", "data": np.frombuffer(header + payload, np.uint8)}
+
+
+def _encoded(pixels: np.ndarray, codec: str, params: list[int]) -> np.ndarray:
+    ok, data = cv2.imencode(".jpg" if codec == "jpeg" else ".png", pixels, params)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {pixels.shape} {pixels.dtype} image as {codec}")
+    return data.reshape(-1)
 
 
 # distortion_model -> coefficient count, in OpenCV's order (k1, k2, p1, p2, k3[, k4, k5, k6])
