@@ -52,11 +52,16 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.io import read_tum_trajectory
+from hero_slam_core.io.message_fields import (
+    compressed_colour_fields,
+    compressed_depth_fields,
+)
 from hero_slam_ros.conversions import (
     camera_info,
     depth_image,
@@ -109,6 +114,11 @@ def main() -> None:
     parser.add_argument("--jitter-ms", type=float, default=0.0)
     parser.add_argument("--upscale", type=float, default=1.0, help="publish the frames this many times larger "
                         "(colour bilinear, depth nearest, intrinsics with them): a high-resolution camera's cost")
+    parser.add_argument("--image-transport", choices=("raw", "compressed"), default="raw",
+                        help="compressed: JPEG colour (quality 95) and compressedDepth (--depth-codec) as "
+                        "image_transport's publishers send them (encoded before the run, as a bag holds them); "
+                        "the tracker subscribes those")
+    parser.add_argument("--depth-codec", choices=("png", "rvl"), default="png")
     parser.add_argument("--node", choices=("tracker", "slam"), default="tracker")
     parser.add_argument("--default-transport", action="store_true",
                         help="Fast DDS defaults (0.5 MB shared memory) instead of config/fastdds_large_images.xml")
@@ -143,8 +153,16 @@ def main() -> None:
         frames = [replace(f, color=cv2.resize(f.color, size, interpolation=cv2.INTER_LINEAR),
                           depth=cv2.resize(f.depth, size, interpolation=cv2.INTER_NEAREST), camera=camera)
                   for f in frames]
-    messages = [(rgb_image(f.color, zero, "camera"), depth_image(f.depth, zero, "camera"),
-                 camera_info(camera, zero, "camera")) for f in frames]
+    if args.image_transport == "compressed":
+        messages = [(CompressedImage(header=Header(frame_id="camera"), **compressed_colour_fields(f.color)),
+                     CompressedImage(header=Header(frame_id="camera"),
+                                     **compressed_depth_fields(f.depth, codec=args.depth_codec)),
+                     camera_info(camera, zero, "camera")) for f in frames]
+        image_kind, suffixes = CompressedImage, ("/compressed", "/compressedDepth")
+    else:
+        messages = [(rgb_image(f.color, zero, "camera"), depth_image(f.depth, zero, "camera"),
+                     camera_info(camera, zero, "camera")) for f in frames]
+        image_kind, suffixes = Image, ("", "")
 
     if args.default_transport:  # both processes on Fast DDS's built-in transports
         defaults = Path(tempfile.mkdtemp()) / "fastdds_defaults.xml"
@@ -158,7 +176,7 @@ def main() -> None:
     os.environ.update(env)
     tracker = subprocess.Popen(
         [sys.executable, "-m", f"hero_slam_ros.{args.node}", "--ros-args", "-p", "device:=cpu", "-p", f"qos:={args.qos}",
-         "-p", "stats_period_s:=10.0",
+         "-p", "stats_period_s:=10.0", "-p", f"image_transport:={args.image_transport}",
          *[arg for param in args.param for arg in ("-p", param)]],
         env=dict(env, **dict(item.split("=", 1) for item in args.node_env)))
     mapper, map_folder = None, Path(tempfile.mkdtemp(prefix="bench_tracker_map_"))
@@ -171,7 +189,8 @@ def main() -> None:
     node = Node("bench_feeder")
     camera_qos = qos_profile_sensor_data if args.qos == "sensor_data" else 10
     pubs = {name: node.create_publisher(kind, topic, camera_qos) for name, kind, topic in (
-        ("color", Image, "color/image"), ("depth", Image, "depth/image"), ("info", CameraInfo, "color/camera_info"))}
+        ("color", image_kind, "color/image" + suffixes[0]), ("depth", image_kind, "depth/image" + suffixes[1]),
+        ("info", CameraInfo, "color/camera_info"))}
     latencies: list[float] = []
     received: list[float] = []
     node.create_subscription(Odometry, "odometry", lambda msg: (
@@ -185,7 +204,7 @@ def main() -> None:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 60
-    while (node.count_subscribers("color/image") == 0 or node.count_publishers("odometry") == 0) and time.monotonic() < deadline:
+    while (pubs["color"].get_subscription_count() == 0 or node.count_publishers("odometry") == 0) and time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.1)
     # Warm-up: the first frames pay one-off costs (imports, first optimiser step); not measured.
     sent, memory, k = 0, [], 0
@@ -221,7 +240,8 @@ def main() -> None:
     lat = np.array(latencies[first:]) / 1e6
     out_rate = len(lat) / args.seconds
     transport = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or "Fast DDS defaults"
-    print(f"{args.node}: {args.qos} QoS, transport {transport}, input {args.rate:.0f} Hz for {args.seconds:.0f} s (after {args.warmup:g} s warm-up), "
+    images = "raw" if args.image_transport == "raw" else f"compressed (JPEG, compressedDepth {args.depth_codec})"
+    print(f"{args.node}: {args.qos} QoS, {images} images, transport {transport}, input {args.rate:.0f} Hz for {args.seconds:.0f} s (after {args.warmup:g} s warm-up), "
           f"{camera.width}x{camera.height}, depth jitter {args.jitter_ms} ms")
     print(f"  frames sent {measured_sent}, odometry received {len(lat)} ({out_rate:.1f} Hz), "
           f"dropped {measured_sent - len(lat)} ({100 * (1 - len(lat) / max(measured_sent, 1)):.1f} %)")
