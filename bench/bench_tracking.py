@@ -2,7 +2,7 @@
 
     python bench/bench_tracking.py SEQUENCE_DIR [SEQUENCE_DIR ...] [--intervals 1 5 10]
         [--profiles hybrid feature_metric rendering] [--max-frames N] [--peer-python PYTHON]
-        [--pairs] [--json FILE]
+        [--pairs] [--json FILE] [--jpeg-quality Q]
 
 SEQUENCE_DIRs are TUM-format folders, e.g. the semireal dev presets (../shared/tools/semireal).
 For each sequence and interval every profile runs through :class:`Slam` exactly as
@@ -14,7 +14,9 @@ call (mapping included). Open3D's ``compute_rgbd_odometry`` (bench/peer_open3d.p
 same associated frames with the interpreter given by ``--peer-python`` (open3d need not be in
 this environment). ``--pairs`` adds the relative-pose error on the real frame pairs (with ``--peer-python`` also
 Open3D's, and a check of each pair's ground truth on the depth alone: Open3D's point-to-plane ICP
-and the depth residual left by the ground truth and by each estimate).
+and the depth residual left by the ground truth and by each estimate). ``--jpeg-quality`` first
+sends every colour image through JPEG (what image_transport's compressed topics deliver), for our
+profiles and the pairs' peer.
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -35,19 +39,30 @@ from scipy.spatial.transform import Rotation
 from hero_slam_core.cli import build_config
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.evaluation import ate
+from hero_slam_core.io.message_fields import compressed_colour_fields, compressed_to_rgb
 from hero_slam_core.slam import Slam
 
 HERE = Path(__file__).resolve().parent
 
 
-def run_profile(path: Path, interval: int, profile: str, max_frames: int | None) -> dict:
+def through_jpeg(frame, quality: int | None):
+    """The frame as a compressed image stream delivers it: its colour JPEG-coded at ``quality``
+    and decoded, with the transport's own functions (None: as it is)."""
+    if quality is None:
+        return frame
+    fields = compressed_colour_fields(frame.color, "jpeg", quality)
+    return replace(frame, color=compressed_to_rgb(SimpleNamespace(**fields)))
+
+
+def run_profile(path: Path, interval: int, profile: str, max_frames: int | None, jpeg_quality: int | None = None
+                ) -> dict:
     cfg = build_config("tum", [], None, False, profile=profile)
     sequence = open_dataset("tum", path, interval=interval, end=None if max_frames is None else max_frames * interval)
     slam = Slam(cfg, sequence.camera)
     states: dict[str, int] = {}
     process_ms = []
     for i in range(len(sequence)):
-        frame = sequence[i]
+        frame = through_jpeg(sequence[i], jpeg_quality)
         start = time.perf_counter()
         result = slam.process(frame, initial_pose=frame.gt_pose if i == 0 else None)
         if i > 0:
@@ -143,7 +158,7 @@ def image_shifts(ref, cur) -> tuple[float, float]:
     return tuple(float(np.hypot(*shift)) for shift in shifts)
 
 
-def relative_pose_errors(profiles: list[str], peer_python: str | None = None) -> dict:
+def relative_pose_errors(profiles: list[str], peer_python: str | None = None, jpeg_quality: int | None = None) -> dict:
     """Relative-pose error (cm, degrees) of each profile on the real pairs (first frame at ground
     truth); with a peer interpreter also Open3D's odometry, how far each profile's pose is from
     Open3D's (two independent estimates that agree, and both miss the ground truth, question the
@@ -155,7 +170,7 @@ def relative_pose_errors(profiles: list[str], peer_python: str | None = None) ->
 
     out = {}
     for pair_id in PAIR_IDS:
-        ref, cur = load_pair(pair_id)
+        ref, cur = (through_jpeg(frame, jpeg_quality) for frame in load_pair(pair_id))
         truth = np.linalg.inv(ref.gt_pose) @ cur.gt_pose
         out[f"image-shift/{pair_id}"] = shifts = image_shifts(ref, cur)
         print(f"  pair {pair_id:12s} image shift: colour {shifts[0]:.2f} px, depth {shifts[1]:.2f} px", flush=True)
@@ -201,6 +216,8 @@ def main() -> None:
     parser.add_argument("--peer-python", default=None, help="interpreter with open3d for the peer (omit to skip)")
     parser.add_argument("--pairs", action="store_true", help="also the relative pose on the real frame pairs")
     parser.add_argument("--json", type=Path, default=None, help="write all results here")
+    parser.add_argument("--jpeg-quality", type=int, default=None, metavar="Q",
+                        help="colour through JPEG at quality Q first, as image_transport's compressed topics carry it")
     args = parser.parse_args()
 
     results: dict = {"runs": {}}
@@ -211,7 +228,7 @@ def main() -> None:
                 if system == "open3d":
                     row = run_peer(args.peer_python, path, interval, args.max_frames)
                 else:
-                    row = run_profile(path, interval, system, args.max_frames)
+                    row = run_profile(path, interval, system, args.max_frames, args.jpeg_quality)
                 if row is None:
                     continue
                 results["runs"][f"{path.name}/i{interval}/{system}"] = row
@@ -219,7 +236,7 @@ def main() -> None:
                       f"FAILED {'yes' if row['failed'] else 'no ':3s}  frames {row['frames']:4d}  "
                       f"track {row['track_ms']:7.1f} ms/frame  {row.get('states', '')}", flush=True)
     if args.pairs:
-        results["pairs"] = relative_pose_errors(args.profiles, args.peer_python)
+        results["pairs"] = relative_pose_errors(args.profiles, args.peer_python, args.jpeg_quality)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
