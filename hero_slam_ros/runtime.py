@@ -355,12 +355,42 @@ def check_qos_overrides(nodes: Sequence[Node]) -> None:
                              f"{', '.join(unknown)} (its topics: {', '.join(topics)})")
 
 
+EXECUTOR_VARIABLE = "HERO_SLAM_EXECUTOR"
+EXECUTORS = ("events", "single_threaded")
+
+
+def make_executor():
+    """rclpy's EventsExecutor (C++, from rclpy 7.1's ``rclpy.experimental``), or its
+    SingleThreadedExecutor with ``HERO_SLAM_EXECUTOR=single_threaded``. The single-threaded one
+    rebuilds its wait set in Python for every message: live at 30 Hz the tracker process used
+    1.09 cores on average with the events executor against 1.16, with a lower p90 latency in
+    5 of 6 alternating runs (RESULTS.md). A UserError names an unknown value."""
+    kind = os.environ.get(EXECUTOR_VARIABLE) or EXECUTORS[0]
+    if kind not in EXECUTORS:
+        raise UserError(f"{EXECUTOR_VARIABLE}={kind!r} is not one of {', '.join(EXECUTORS)}")
+    if kind == "single_threaded":
+        return SingleThreadedExecutor()
+    from rclpy.experimental import EventsExecutor
+
+    # Its factory turns on faulthandler for sys.stderr, which needs a file descriptor: a caller
+    # that replaced sys.stderr (a test capturing output) lends it the process's own meanwhile.
+    replaced = sys.stderr
+    try:
+        replaced.fileno()
+    except (AttributeError, OSError, ValueError):
+        sys.stderr = sys.__stderr__
+    try:
+        return EventsExecutor()
+    finally:
+        sys.stderr = replaced
+
+
 def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[str] | None = None,
               until: Callable[[], bool] | None = None, switch_interval_s: float | None = None) -> int:
     """Spin the nodes until Ctrl-C (or ``until()`` holds); exit status 2 (one fatal line) for a bad
     parameter or config. ``switch_interval_s``: the process's GIL switch interval, when given.
 
-    All nodes share one single-threaded executor: their callbacks only queue work for the
+    All nodes share one single-threaded executor (:func:`make_executor`): their callbacks only queue work for the
     nodes' own worker threads, so they never wait for each other's heavy work. rclpy's
     MultiThreadedExecutor busy-waits while a callback group is busy and starves those worker
     threads (the slam executable tracked 0.4 instead of 1.2 frames/s live with it). Nodes are
@@ -391,7 +421,7 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
         # ``nodes`` would skip its shutdown (outputs unwritten), one inside rclpy's executor
         # constructor makes it complain from a half-built __del__.
         with interrupts_deferred():
-            executor = SingleThreadedExecutor()
+            executor = make_executor()
             nodes = make_nodes()
             check_qos_overrides(nodes)
             handler = RosLogHandler(nodes[0].get_logger())
@@ -399,11 +429,10 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
             core_log.setLevel(logging.INFO)
             for node in nodes:
                 executor.add_node(node)
-        if until is None:
-            executor.spin()
-        else:
-            while not until():
-                executor.spin_once(timeout_sec=0.1)
+        # spin_once returns to Python at least every 0.1 s: Ctrl-C is seen there (the events
+        # executor's own spin() waits in C++), and a context shut down by SIGTERM ends the loop.
+        while rclpy.ok() and not (until is not None and until()):
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, UserError) as exc:

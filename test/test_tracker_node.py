@@ -32,6 +32,7 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph import (
@@ -49,6 +50,7 @@ from terminal import hang_up_after, start_in_terminal
 
 from hero_slam_core.config import config_path
 from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import read_tum_trajectory, rvl
 from hero_slam_core.slam import Slam
@@ -56,7 +58,7 @@ from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
 from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
-from hero_slam_ros.runtime import check_qos_overrides
+from hero_slam_ros.runtime import EXECUTOR_VARIABLE, check_qos_overrides, make_executor
 from hero_slam_ros.status import status_lines
 from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode
 
@@ -897,6 +899,28 @@ def test_module_entry_point_exits_cleanly(tmp_path):
     assert "parameter 'profile': 'fast' is not one of" in bad.stdout and "Traceback" not in bad.stdout
     assert good.returncode == 0, out
     assert "Traceback" not in out and "no tracked frames" in out
+
+
+def test_the_executables_spin_on_the_events_executor_unless_told_otherwise(monkeypatch, capsys):
+    """rclpy's C++ EventsExecutor by default (also when a caller replaced sys.stderr, which its
+    factory hands to faulthandler: put back after); HERO_SLAM_EXECUTOR=single_threaded gives the
+    Python one; another value is a UserError naming it, and the executable's one fatal line."""
+    rclpy.init()
+    try:
+        monkeypatch.delenv(EXECUTOR_VARIABLE, raising=False)
+        replaced = sys.stderr  # capsys: a stream without a file descriptor
+        assert type(make_executor()).__name__ == "EventsExecutor" and sys.stderr is replaced
+        monkeypatch.setenv(EXECUTOR_VARIABLE, "single_threaded")
+        assert isinstance(make_executor(), SingleThreadedExecutor)
+        monkeypatch.setenv(EXECUTOR_VARIABLE, "multi")
+        with pytest.raises(UserError, match="HERO_SLAM_EXECUTOR='multi' is not one of events, single_threaded"):
+            make_executor()
+    finally:
+        rclpy.shutdown()
+    done = subprocess.run([sys.executable, "-m", "hero_slam_ros.tracker"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120, env=dict(os.environ, HERO_SLAM_EXECUTOR="multi"))
+    assert done.returncode == 2 and "[FATAL]" in done.stderr + done.stdout
+    assert "HERO_SLAM_EXECUTOR='multi' is not one of" in done.stderr + done.stdout and "Traceback" not in done.stderr
 
 
 def test_ctrl_c_while_the_node_is_built_waits_for_it_and_shuts_it_down(tmp_path):
