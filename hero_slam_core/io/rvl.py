@@ -29,6 +29,8 @@ def encode(units: np.ndarray) -> bytes:
     flat = np.ascontiguousarray(units, dtype=np.uint16).reshape(-1)
     if not len(flat):
         return b""
+    if len(flat) >= 1 << (3 * _MAX_NIBBLES):
+        raise ValueError(f"{len(flat)} pixels: a run that long needs more than {3 * _MAX_NIBBLES} bits")
     nonzero = flat != 0
     # A run starts at the first pixel and wherever a zero follows a non-zero pixel.
     starts = np.concatenate([[0], np.flatnonzero(nonzero[:-1] & ~nonzero[1:]) + 1])
