@@ -169,6 +169,24 @@ class _Prepared:
     prepared: PreparedFrame
 
 
+_PLAUSIBLE_STAMP_AGE_MS = 60_000.0  # beyond, the image stamps come from another clock
+
+
+def stamp_age_text(ms: float) -> str:
+    """The stats line's stamp-to-odometry: milliseconds, or what an implausible age means (a bag
+    played without /clock carries its recording's stamps, years behind this node's clock)."""
+    if math.isnan(ms):
+        return "- ms"
+    if abs(ms) <= _PLAUSIBLE_STAMP_AGE_MS:
+        return f"{ms:.0f} ms"
+    seconds = abs(ms) / 1000
+    unit, size = next((u, n) for u, n in (("years", 365.25 * 86400), ("days", 86400), ("h", 3600), ("min", 60))
+                      if seconds >= n)
+    where = "behind" if ms > 0 else "ahead of"
+    return (f"- (the image stamps are {seconds / size:.1f} {unit} {where} this node's clock: a bag played without "
+            "/clock? hero-slam replay --clock with use_sim_time:=true)")
+
+
 def _describe(camera: PinholeCamera) -> str:
     text = f"{camera.width}x{camera.height} fx={camera.fx:g} fy={camera.fy:g} cx={camera.cx:g} cy={camera.cy:g}"
     return text + (f" D={list(camera.distortion)}" if camera.has_distortion else "")
@@ -455,7 +473,7 @@ class TrackerNode(WorkerNode):
             return  # nothing arrived: the watchdog says what is missing
         dropped = {k: delta[f"dropped_{k}"] for k in ("busy", "paused", "sync", "time")}
         dropped["invalid"] = delta["invalid"]
-        latency = {k: "-" if math.isnan(v) else f"{v:.0f}" for k, v in self.latency_ms().items()}
+        latency = self.latency_ms()
         track = (f"{np.median(self._track_ms):.0f} (p90 {np.percentile(self._track_ms, 90):.0f})"
                  if self._track_ms else "-")
         states = ", ".join(f"{s} {delta[f'state_{s}']}" for s in ("ok", "weak", "lost") if delta[f"state_{s}"])
@@ -465,8 +483,8 @@ class TrackerNode(WorkerNode):
             f"{delta['processed'] / period:.1f} frames/s tracked of {delta['color'] / period:.1f}/s received "
             f"({states or 'none tracked'}); dropped in the last {period:.0f} s: {sum(dropped.values())} "
             f"({', '.join(f'{k} {v}' for k, v in dropped.items())}); median track {track} ms, "
-            f"stamp-to-odometry {latency['stamp_to_odometry']} ms, sync-to-publish {latency['sync_to_publish']} ms"
-            f"{handoff}"
+            f"stamp-to-odometry {stamp_age_text(latency['stamp_to_odometry'])}, sync-to-publish "
+            f"{'-' if math.isnan(latency['sync_to_publish']) else round(latency['sync_to_publish'])} ms{handoff}"
         )
 
     def health(self, period: float, delta: Counter) -> Health:

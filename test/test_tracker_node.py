@@ -60,7 +60,7 @@ from hero_slam_ros.diagnostics import level_of
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.runtime import EXECUTOR_VARIABLE, check_qos_overrides, make_executor
 from hero_slam_ros.status import status_lines
-from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode
+from hero_slam_ros.tracker import TRACKER_SPECS, TrackerNode, stamp_age_text
 
 pytestmark = pytest.mark.usefixtures("ros_domain")  # env set before any rclpy.init
 
@@ -333,6 +333,19 @@ def test_latency_from_the_image_stamp_covers_the_whole_path(graphs, room):
     graph.spin_until(lambda: graph.tracker.counters["processed"] == 4, "four frames tracked")
     latency = graph.tracker.latency_ms()
     assert 0 < latency["sync_to_publish"] < latency["stamp_to_odometry"] < 5_000, latency
+
+
+def test_the_stats_line_says_when_the_stamps_come_from_another_clock():
+    """A bag replayed without /clock carries its recording's stamps: the stats line names that
+    instead of printing a stamp-to-odometry of hundreds of billions of milliseconds."""
+    assert stamp_age_text(42.4) == "42 ms" and stamp_age_text(-12.0) == "-12 ms"
+    assert stamp_age_text(math.nan) == "- ms"
+    recorded = (time.time_ns() - 1_305_031_102 * 10**9) / 1e6  # TUM fr1 xyz was recorded in May 2011
+    text = stamp_age_text(recorded)
+    years = recorded / 1000 / (365.25 * 86400)
+    assert text.startswith(f"- (the image stamps are {years:.1f} years behind this node's clock: a bag played")
+    assert "replay --clock with use_sim_time:=true" in text
+    assert "2.0 h ahead of" in stamp_age_text(-2 * 3600e3) and "5.0 min behind" in stamp_age_text(5 * 60e3)
 
 
 def test_the_trajectory_file_grows_while_tracking_so_a_killed_node_keeps_it(graphs, room, tmp_path):
