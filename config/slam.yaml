@@ -35,7 +35,7 @@ tracker:
     # reliable publishers), system_default. Read-only.
     qos: sensor_data
     # raw: sensor_msgs/Image on color/image and depth/image; compressed: image_transport's
-    # compressed colour (JPEG or PNG) on color/image/compressed and compressedDepth (PNG) on
+    # compressed colour (JPEG or PNG) on color/image/compressed and compressedDepth (PNG or RVL) on
     # depth/image/compressedDepth, as recorded bags often carry them. Read-only.
     image_transport: raw
     # Per-topic synchroniser queue and input history depth, in messages (1-1000). Read-only.

@@ -106,8 +106,9 @@ _TRACKER_SPECS: list[Spec] = [
     Spec("qos", "sensor_data", "input QoS: sensor_data (best effort; matches every camera driver), reliable "
          "(only reliable publishers), system_default", choices=QOS_CHOICES),
     Spec("image_transport", "raw", "raw: sensor_msgs/Image on color/image and depth/image; compressed: "
-         "image_transport's compressed colour (JPEG or PNG) on color/image/compressed and compressedDepth (PNG) "
-         "on depth/image/compressedDepth, as recorded bags often carry them", choices=("raw", "compressed")),
+         "image_transport's compressed colour (JPEG or PNG) on color/image/compressed and compressedDepth "
+         "(PNG or RVL) on depth/image/compressedDepth, as recorded bags often carry them",
+         choices=("raw", "compressed")),
     Spec("queue_size", 10, "per-topic synchroniser queue and input history depth (messages)", minimum=1, maximum=1000),
     Spec("slop", 0.02, "largest stamp difference (s) between the colour and depth images of one frame",
          minimum=0.0, maximum=1.0),
