@@ -71,12 +71,13 @@ def decode(data: bytes, pixels: int) -> np.ndarray:
             raise RvlError(f"RVL stream ends after {decoded} of {pixels} pixels")
         zeros, nonzeros = int(values[index]), int(values[index + 1])
         headers.append(index)
-        decoded += zeros + nonzeros
         index += 2 + nonzeros
+        if index > len(values):  # before counting the run: its pixels were never decoded
+            raise RvlError(f"RVL stream ends inside its last run, after {decoded + zeros} of {pixels} pixels "
+                           f"({index - len(values)} pixel values missing)")
+        decoded += zeros + nonzeros
     if decoded > pixels:
         raise RvlError(f"RVL runs cover {decoded} pixels, more than the image's {pixels}")
-    if index > len(values):
-        raise RvlError(f"RVL stream ends inside its last run ({index - len(values)} pixel values missing)")
     headers = np.asarray(headers, dtype=np.int64)
     zeros, nonzeros = values[headers], values[headers + 1]
     is_delta = np.ones(index, dtype=bool)
