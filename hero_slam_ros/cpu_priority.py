@@ -106,14 +106,21 @@ def lower_session_priority(niceness: int) -> SessionPriority | None:
     others = tuple(sorted(pid for pid in members() if pid != os.getpid() and pid not in ancestors))
     if others:
         return SessionPriority(name, control, before, before, others, left_by=left_by)
+    # The record goes first: a mapper killed between the two leaves a record the next one sees
+    # does not hold (the group not at its niceness), never a raised group without a record.
+    record = {"boot": _boot_id(), "pid": os.getpid(), "before": before, "now": niceness}
+    _write_record(name, record)
     try:
         control.write_text(str(niceness))
     except OSError as exc:  # a sandbox's refusal; a cgroup of another owner (an ssh login's scope)
+        _record_path(name).unlink(missing_ok=True)
         return SessionPriority(name, control, before, before, refused=exc.strerror or str(exc), left_by=left_by)
     after = _read_nice(control)
     found = SessionPriority(name, control, before, after if after is not None else before, left_by=left_by)
-    if found.changed:
-        _write_record(name, {"boot": _boot_id(), "pid": os.getpid(), "before": before, "now": found.now})
+    if not found.changed:
+        _record_path(name).unlink(missing_ok=True)
+    elif found.now != niceness:  # the kernel took another value (a limit)
+        _write_record(name, {**record, "now": found.now})
     return found
 
 

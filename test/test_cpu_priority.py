@@ -159,6 +159,30 @@ def test_a_cgroup_that_refuses_the_niceness_is_reported_and_kept(proc):
     found = lower_session_priority(10)
     assert found is not None and (found.before, found.now, found.changed) == (0, 0, False)
     assert found.refused == "Invalid argument"
+    assert not record(proc).exists()  # written before the try, gone with it
+
+
+def test_the_record_is_in_place_before_the_niceness_is_raised(proc, monkeypatch):
+    """A mapper killed between the two steps must not leave a raised group without a record (the
+    next mapper could not give it back): at the moment of the raise the record already names it."""
+    write_proc(proc, {os.getpid(): "/autogroup-8 nice 0", PARENT: "/autogroup-8 nice 0"}, cgroup=f"0::/{SCOPE}\n")
+    scope = write_cgroup(proc, SCOPE, [os.getpid(), PARENT], cpu=True, nice=2)
+    seen_at_raise = []
+    write_text = Path.write_text
+
+    def watching(path, text, *args, **kwargs):
+        if path == scope / "cpu.weight.nice":
+            seen_at_raise.append(json.loads(record(proc).read_text()) if record(proc).exists() else None)
+        return write_text(path, text, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", watching)
+    found = lower_session_priority(10)
+    assert found is not None and found.changed
+    assert seen_at_raise == [{"boot": BOOT, "pid": os.getpid(), "before": 2, "now": 10}]
+    # Killed just then: the next mapper (another pid, the group still at 2) finds the record does not hold.
+    (scope / "cpu.weight.nice").write_text("2")
+    record(proc).write_text(json.dumps({"boot": BOOT, "pid": KILLED, "before": 2, "now": 10}))
+    assert lower_session_priority(2) is None and not record(proc).exists()
 
 
 def test_no_cpu_controller_on_the_path_leaves_the_autogroup_in_charge(proc):

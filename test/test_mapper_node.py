@@ -603,7 +603,9 @@ def test_a_mapper_killed_outright_leaves_a_record_the_next_mapper_gives_the_nice
         signal.signal(signal.SIGINT, lambda *_: None)  # the terminal's Ctrl-C is for the mapper
         mapper = [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu", "-p", "niceness:=7"]
         first = subprocess.Popen(mapper)
-        while not list(Path({str(tmp_path)!r}, "hero_slam").glob("*.json")):  # raised and recorded
+        # Recorded (the final name: pathlib's glob also matches the hidden file being written) and raised.
+        while not (list(Path({str(tmp_path)!r}, "hero_slam").glob("session-priority-*.json"))
+                   and Path("/proc/self/autogroup").read_text().split()[-1] == "7"):
             time.sleep(0.1)
         first.kill()
         first.wait()
