@@ -71,16 +71,20 @@ def terminate_as_interrupt() -> Iterator[None]:
 
 
 @contextmanager
-def interrupts_deferred() -> Iterator[None]:
+def interrupts_deferred(second_raises: bool = False) -> Iterator[list[int]]:
     """(main thread) A Ctrl-C or hangup while the block runs is noted and raised as
     KeyboardInterrupt once it ends, so what the block builds is complete and can be shut down.
     Blocking the signals on this thread would not do: the kernel hands a process's signal to
-    any thread that does not block it (torch's, rclpy's), and Python raises it here all the same."""
+    any thread that does not block it (torch's, rclpy's), and Python raises it here all the same.
+    The block gets the list of signals noted so far, to end itself early by; with
+    ``second_raises`` a second signal raises at once (a block stuck in a long step)."""
     noted: list[int] = []
 
     def note(signum, frame):
         if signum == _HANGUP:
             quiet_dead_terminal()
+        if noted and second_raises:
+            raise KeyboardInterrupt(f"signal {signum}")
         noted.append(signum)
 
     signals = [signal.SIGINT] + ([_HANGUP] if _HANGUP is not None else [])
@@ -89,7 +93,7 @@ def interrupts_deferred() -> Iterator[None]:
         if signal.getsignal(signum) != signal.SIG_IGN:
             previous[signum] = signal.signal(signum, note)
     try:
-        yield
+        yield noted
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)

@@ -397,7 +397,7 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     destroyed in the order given (the tracker before the mapper that publishes its map). The
     core's logging goes to the first node's logger.
 
-    Ctrl-C raises KeyboardInterrupt with the context still valid, so shutting down (joining
+    Ctrl-C ends the spinning with the context still valid, so shutting down (joining
     workers, writing outputs, logging to /rosout) happens on a live context; SIGTERM (launch's
     escalation) keeps rclpy's handler, which shuts the context down first. Ctrl-C is honoured
     even when the process was started with SIGINT ignored (:func:`honour_ctrl_c`); a hangup (the
@@ -431,8 +431,12 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
                 executor.add_node(node)
         # spin_once returns to Python at least every 0.1 s: Ctrl-C is seen there (the events
         # executor's own spin() waits in C++), and a context shut down by SIGTERM ends the loop.
-        while rclpy.ok() and not (until is not None and until()):
-            executor.spin_once(timeout_sec=0.1)
+        # Ctrl-C is noted, not raised inside the callback it interrupts: the events executor
+        # logs an exception escaping a callback as FATAL with its traceback (a second Ctrl-C
+        # still raises at once, for a callback that does not return).
+        with interrupts_deferred(second_raises=True) as interrupted:
+            while rclpy.ok() and not interrupted and not (until is not None and until()):
+                executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ParameterException, UserError) as exc:

@@ -960,6 +960,44 @@ def test_ctrl_c_while_the_node_is_built_waits_for_it_and_shuts_it_down(tmp_path)
     assert "node built" in out and "no tracked frames" in out, out  # built, then closed
 
 
+@pytest.mark.parametrize("presses", [1, 2])
+def test_ctrl_c_inside_a_callback_lets_it_finish_and_a_second_one_cuts_it_short(presses):
+    """The events executor logs an exception escaping a callback as FATAL with a traceback, so
+    Ctrl-C is noted and the spinning ends once the callback returns (no FATAL at a plain Ctrl-C);
+    a second Ctrl-C raises where it lands, for a callback that would not return. Either way the
+    node is shut down and the exit status is 0."""
+    script = textwrap.dedent(f"""
+        import os, signal, sys, time
+        from rclpy.node import Node
+        from hero_slam_ros.runtime import run_nodes
+
+        class Interrupted(Node):
+            def __init__(self):
+                super().__init__("interrupted")
+                self.ticks = 0
+                self.create_timer(0.05, self.tick)
+
+            def tick(self):
+                self.ticks += 1
+                if self.ticks == 3:
+                    for _ in range({presses}):
+                        os.kill(os.getpid(), signal.SIGINT)
+                        time.sleep(0.2)  # the handler runs in here
+                    print("the callback ran to its end", flush=True)
+
+            def destroy_node(self):
+                print(f"shut down after {{self.ticks}} ticks", flush=True)
+                super().destroy_node()
+
+        sys.exit(run_nodes(lambda: [Interrupted()], "interrupted"))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0 and "shut down after 3 ticks" in out, out
+    assert ("the callback ran to its end" in out) == (presses == 1), out
+    assert ("FATAL" in out) == (presses == 2), out  # the second press: the executor's own report
+
+
 @pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="no hangup signal on this platform")
 def test_a_terminal_that_closes_shuts_the_node_down_as_ctrl_c_does():
     """SIGHUP (a terminal window closed, an ssh connection dropped) ends the tracker through its
