@@ -4,6 +4,7 @@
     python bench/bench_tracker_node.py SEQUENCE_DIR [--seconds 60] [--rate 30] [--jitter-ms 0]
                                        [--node tracker|slam] [--warmup 5]
                                        [--with-mapper [--mapper-nice N] [--mapper-session]]
+                                       [--gauge-frames 150]
 
 A feeder publishes a TUM-format sequence's 640x480 frames (``--upscale``: larger) at ``--rate`` Hz (played forwards,
 then backwards, and so on: the camera never teleports, so long runs stay trackable), stamped
@@ -23,6 +24,9 @@ tracker's keyframes (the tracker_mapper launch file's pair on one machine), at n
 ``--mapper-nice``; the report adds how many keyframes its saved map holds. ``--mapper-session``
 starts it in a session of its own, as from a second terminal (Linux's autogroup scheduling then
 weighs the two sessions alike, whatever the niceness of the processes inside).
+Before and after the run, the offline feature_metric pipeline is timed on the sequence's first
+``--gauge-frames`` frames with nothing else running (the tracking benchmark's figure): this VM's
+speed drifts by half within minutes, so the report gives the latency as a ratio to that gauge too.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import rclpy
+from bench_tracking import run_profile
 from diagnostics_tally import DiagnosticsTally
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
@@ -133,6 +138,9 @@ def main() -> None:
     parser.add_argument("--with-mapper", action="store_true",
                         help="also run the mapper node as its own process on the tracker's keyframes (the "
                         "tracker_mapper launch file's pair); --watch-map then watches its outputs")
+    parser.add_argument("--gauge-frames", type=int, default=150, help="before and after the run, time the offline "
+                        "feature_metric pipeline on this many frames of the sequence (0: not): this VM's speed drifts "
+                        "by half within minutes, and the latency reads against it")
     parser.add_argument("--watch-only", type=Path, default=None, help=argparse.SUPPRESS)  # the map watcher's process
     parser.add_argument("--mapper-nice", type=int, default=10, help="with --with-mapper: the mapper's niceness "
                         "parameter (0: as started)")
@@ -143,6 +151,7 @@ def main() -> None:
         watch_map(args.watch_only, args.seconds)
         return
 
+    gauge_ms = [machine_gauge(args.sequence, args.gauge_frames)] if args.gauge_frames else []
     sequence = open_dataset("tum", args.sequence, end=args.frames)
     frames = [sequence[i] for i in range(len(sequence))]
     zero = ns_to_stamp(0)
@@ -270,6 +279,18 @@ def main() -> None:
         print(f"  mapper (niceness {args.mapper_nice}{session}): {mapped} keyframes in its saved map")
     node.destroy_node()
     rclpy.shutdown()
+    if gauge_ms:
+        gauge_ms.append(machine_gauge(args.sequence, args.gauge_frames))
+        ratio = f"; latency median {np.median(lat) / np.mean(gauge_ms):.2f}x their mean" if len(lat) else ""
+        print(f"  machine gauge (offline feature_metric on the first {args.gauge_frames} frames, one thread): "
+              f"{gauge_ms[0]:.1f} ms a frame before the run, {gauge_ms[1]:.1f} after{ratio}")
+
+
+def machine_gauge(sequence: Path, frames: int) -> float:
+    """Median milliseconds a frame of the offline feature_metric pipeline (prepare and track, the
+    tracking benchmark's figure) on the sequence's first ``frames``: the same work as the
+    tracker's, measured with nothing else running, to read a live run against."""
+    return run_profile(sequence, 1, "feature_metric", frames)["track_ms"]
 
 
 if __name__ == "__main__":
