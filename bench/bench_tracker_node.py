@@ -147,6 +147,8 @@ def main() -> None:
     parser.add_argument("--mapper-session", action="store_true", help="with --with-mapper: start the mapper in a "
                         "session of its own, as from another terminal")
     args = parser.parse_args()
+    if args.gauge_frames < 0 or args.gauge_frames == 1:
+        parser.error(f"--gauge-frames must be 0 (no gauge) or at least 2, got {args.gauge_frames}")
     if args.watch_only is not None:
         watch_map(args.watch_only, args.seconds)
         return
