@@ -17,11 +17,12 @@ def start_in_terminal(command: list[str], ignore_hangup: bool = False, **kwargs)
     """``command`` as a terminal runs it: in a session of its own whose controlling terminal is a
     new pty; closing the returned master end hangs that terminal up (SIGHUP to the session, as
     when a terminal window closes or an ssh connection drops). ``ignore_hangup``: started with
-    SIGHUP ignored, as ``nohup`` does."""
+    SIGHUP ignored, as ``nohup`` does; otherwise with its default action, whatever the test run
+    inherited (a suite started under ``nohup`` from a script passes SIGHUP on ignored)."""
     master, slave = os.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))  # a terminal's size (tqdm asks)
     wrapper = ("import fcntl, os, signal, sys, termios; fcntl.ioctl(0, termios.TIOCSCTTY, 0); "
-               f"{'signal.signal(signal.SIGHUP, signal.SIG_IGN); ' if ignore_hangup else ''}"
+               f"signal.signal(signal.SIGHUP, signal.{'SIG_IGN' if ignore_hangup else 'SIG_DFL'}); "
                "os.execvp(sys.argv[1], sys.argv[1:])")
     try:
         process = subprocess.Popen([sys.executable, "-c", wrapper, *command], stdin=slave, stdout=slave, stderr=slave,
