@@ -30,7 +30,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from .parallel import opencv_on_calling_threads, run_inline_on_this_thread
+from .parallel import named_thread, opencv_on_calling_threads, run_inline_on_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -190,7 +190,7 @@ class LivePipeline(Generic[Raw, Prepared, Result]):
             opencv_on_calling_threads()
         if spawn is None:
             def spawn(target, name):
-                threading.Thread(target=target, name=name, daemon=True).start()
+                named_thread(target, name).start()
         spawn(self._prepare_loop, "hero-slam-prepare")
         spawn(self._track_loop, "hero-slam-tracker")
 

@@ -10,6 +10,8 @@ tracker's prepare thread, next to its track thread) runs its jobs inline instead
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -21,6 +23,33 @@ _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 _THIS_THREAD = threading.local()  # .inline: this thread runs in_background's jobs itself
 _BACKGROUND_WORKERS = 2  # a frame's lookup planes and its dense descriptors at once
+_PR_SET_NAME = 15  # prctl(2): name the calling thread (15 bytes and a NUL)
+_NAME_PREFIX = "hero-slam-"
+
+
+def named_thread(target: Callable[[], None], name: str, daemon: bool = True) -> threading.Thread:
+    """A thread (not started) called ``name`` in Python and, on Linux, for the kernel too (see
+    :func:`name_this_thread`)."""
+    def run() -> None:
+        name_this_thread(name)
+        target()
+
+    return threading.Thread(target=run, name=name, daemon=daemon)
+
+
+def name_this_thread(name: str) -> None:
+    """Give the calling thread ``name`` where ``top -H``, ``ps -L`` and /proc/<pid>/task/*/comm
+    show it: every thread of a Python process is otherwise "python", and which one of a
+    tracker's burns the CPU is then guesswork. The kernel keeps 15 bytes, so the name goes there
+    without the common "hero-slam-" prefix ("prepare", "tracker", "mapper-node"). Elsewhere, or
+    where libc will not, nothing changes."""
+    if sys.platform != "linux":
+        return
+    short = name.removeprefix(_NAME_PREFIX).encode()[:15]
+    try:
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, ctypes.c_char_p(short), 0, 0, 0)
+    except (OSError, AttributeError):  # no libc to load, or one without prctl
+        return
 
 
 def shared_pool(workers: int) -> ThreadPoolExecutor:
@@ -28,7 +57,9 @@ def shared_pool(workers: int) -> ThreadPoolExecutor:
     with _POOLS_LOCK:
         pool = _POOLS.get(workers)
         if pool is None:
-            pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix=f"hero-slam-{workers}")
+            name = f"{_NAME_PREFIX}pool{workers}"
+            pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix=name, initializer=name_this_thread,
+                                                        initargs=(name,))
         return pool
 
 

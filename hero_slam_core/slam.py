@@ -33,7 +33,7 @@ from .mapping.bounds import configured_bounds
 from .mapping.export import MeshSource, keyframe_cloud
 from .mapping.map_builder import initialise_map, map_mesh
 from .mapping.mapper import Mapper
-from .parallel import in_background, use_intra_op_threads
+from .parallel import in_background, named_thread, use_intra_op_threads
 from .pose_log import GrowingArray, PoseLog
 from .tracking.correspondence import (
     Association,
@@ -231,7 +231,7 @@ class Slam:
         self.timings["map_ms"].append(1000 * (time.perf_counter() - start))
         if self.cfg.mapping.background:
             self._queue = queue.Queue(maxsize=4)
-            self._worker = threading.Thread(target=self._mapping_loop, name="hero-slam-mapper", daemon=True)
+            self._worker = named_thread(self._mapping_loop, "hero-slam-mapper")
             self._worker.start()
 
     def finish(self) -> None:

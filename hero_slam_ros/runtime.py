@@ -28,6 +28,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
 from hero_slam_core.interrupts import hang_up_as_interrupt, interrupts_deferred
+from hero_slam_core.parallel import named_thread
 
 from .diagnostics import (
     DIAGNOSTICS_QOS,
@@ -218,7 +219,7 @@ class WorkerNode(WarningsMixin, Node):
             raise ParameterError(prefix, f"{exc} (overridden: {overrides})") from None
 
     def _start_worker(self, target: Callable[[], None], name: str) -> None:
-        worker = threading.Thread(target=target, name=name, daemon=True)
+        worker = named_thread(target, name)
         self._workers.append(worker)
         worker.start()
 

@@ -182,8 +182,11 @@ def test_a_terminal_that_hangs_up_mid_run_leaves_the_outputs_computed_so_far(tmp
     out = tmp_path / "out"
     process, master = start_in_terminal([sys.executable, "-m", "hero_slam_core.cli", "run", "--dataset", "synthetic",
                                          str(room), "--profile", "feature_metric", "--out", str(out)], cwd=REPO)
-    hang_up_after(master, r"\b([1-9]\d)/300\b")  # tqdm's count
-    assert process.wait(timeout=120) == 130
+    try:
+        hang_up_after(master, r"\b([1-9]\d)/300\b")  # tqdm's count
+        assert process.wait(timeout=120) == 130
+    finally:
+        process.kill()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True and 10 <= metrics["frames"] < 300
     assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == metrics["frames"]

@@ -1,6 +1,7 @@
 """The shared worker threads that let a frame's independent steps use a second core."""
 
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from hero_slam_core.features.base import to_gray_uint8
 from hero_slam_core.features.orb import OrbFrontEnd, normalised_patch_descriptors
 from hero_slam_core.parallel import (
     in_background,
+    named_thread,
     run_inline_on_this_thread,
     shared_pool,
 )
@@ -68,3 +70,21 @@ def test_a_thread_that_asked_runs_its_jobs_inline():
     with pytest.raises(ValueError):
         seen["error"].result(timeout=5.0)
     assert in_background(threading.get_ident).result(timeout=5.0) != threading.get_ident()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread names are read from Linux's /proc")
+def test_threads_carry_their_names_where_top_and_ps_show_them():
+    """The kernel's name of a thread (top -H, ps -L) is the Python one without the common prefix,
+    cut to the kernel's 15 bytes; the shared pool's workers are named too."""
+    seen = {}
+
+    def record():
+        seen[threading.current_thread().name] = Path(f"/proc/self/task/{threading.get_native_id()}/comm").read_text()
+
+    for name in ("hero-slam-tracker", "hero-slam-map-publisher-and-more"):
+        thread = named_thread(record, name)
+        thread.start()
+        thread.join()
+    pooled = shared_pool(2).submit(lambda: Path(f"/proc/self/task/{threading.get_native_id()}/comm").read_text())
+    assert seen == {"hero-slam-tracker": "tracker\n", "hero-slam-map-publisher-and-more": "map-publisher-a\n"}
+    assert pooled.result() == "pool2\n"

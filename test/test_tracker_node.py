@@ -1007,12 +1007,15 @@ def test_a_terminal_that_closes_shuts_the_node_down_as_ctrl_c_does():
                "-p", "sync_warning_s:=0.3"]
     spinning = "no synchronised frame for"
     process, master = start_in_terminal(command, cwd=ROOT)
-    hang_up_after(master, spinning)
-    assert process.wait(timeout=60) == 0  # negative: killed by the signal
+    try:  # a failure must not leave the node running (it outlived a failed run before)
+        hang_up_after(master, spinning)
+        assert process.wait(timeout=60) == 0  # negative: killed by the signal
+    finally:
+        process.kill()
 
     process, master = start_in_terminal(command, ignore_hangup=True, cwd=ROOT)
-    hang_up_after(master, spinning)
     try:
+        hang_up_after(master, spinning)
         time.sleep(2.0)
         assert process.poll() is None  # nohup's choice is kept
         process.send_signal(signal.SIGINT)
