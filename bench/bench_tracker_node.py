@@ -24,9 +24,11 @@ tracker's keyframes (the tracker_mapper launch file's pair on one machine), at n
 ``--mapper-nice``; the report adds how many keyframes its saved map holds. ``--mapper-session``
 starts it in a session of its own, as from a second terminal (Linux's autogroup scheduling then
 weighs the two sessions alike, whatever the niceness of the processes inside).
-Before and after the run, the offline feature_metric pipeline is timed on the sequence's first
-``--gauge-frames`` frames with nothing else running (the tracking benchmark's figure): this VM's
-speed drifts by half within minutes, so the report gives the latency as a ratio to that gauge too.
+The report also gives each of the node's threads (named: prepare, tracker, ...) its time on a
+CPU and waiting for one per frame sent (/proc schedstat). Before and after the run, the offline
+feature_metric pipeline is timed on the sequence's first ``--gauge-frames`` frames with nothing
+else running (the tracking benchmark's figure): this VM's speed drifts by half within minutes,
+so the report gives the latency as a ratio to that gauge too.
 """
 
 from __future__ import annotations
@@ -75,6 +77,31 @@ from hero_slam_ros.conversions import (
     stamp_to_ns,
 )
 from hero_slam_ros.transport import use_large_image_transport
+
+
+def thread_times(pid: int) -> dict[str, tuple[int, int]]:
+    """Nanoseconds on a CPU and waiting for one (/proc/<pid>/task/*/schedstat), summed per thread
+    name (the nodes name their threads: prepare, tracker, ...); empty where /proc has none."""
+    totals: dict[str, tuple[int, int]] = {}
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            name = (task / "comm").read_text().strip()
+            on_cpu, waiting = map(int, (task / "schedstat").read_text().split()[:2])
+        except (OSError, ValueError):  # the thread ended meanwhile
+            continue
+        before = totals.get(name, (0, 0))
+        totals[name] = (before[0] + on_cpu, before[1] + waiting)
+    return totals
+
+
+def thread_report(before: dict[str, tuple[int, int]], after: dict[str, tuple[int, int]], frames: int) -> str:
+    """Per thread name, ms on a CPU and ms waiting for one per input frame, the busiest first
+    (threads that started meanwhile count from zero, those that ended are left out)."""
+    spent = {name: (on - before.get(name, (0, 0))[0], wait - before.get(name, (0, 0))[1])
+             for name, (on, wait) in after.items()}
+    busiest = sorted(spent.items(), key=lambda item: -item[1][0])[:5]
+    return ", ".join(f"{name} {on / 1e6 / frames:.1f} (+{wait / 1e6 / frames:.1f} waiting)"
+                     for name, (on, wait) in busiest)
 
 
 def resident_mb(pid: int) -> float:
@@ -224,6 +251,7 @@ def main() -> None:
     warmup_end = start + args.warmup
     end = warmup_end + args.seconds
     measured_sent, measured_from = 0, None
+    threads_before: dict[str, tuple[int, int]] = {}
     while time.monotonic() < end:
         now = time.monotonic()
         if now >= next_send:
@@ -241,6 +269,7 @@ def main() -> None:
                 if measured_from is None:
                     measured_from = (len(latencies), now)
                     measuring[0] = True
+                    threads_before = thread_times(tracker.pid)
                 measured_sent += 1
             next_send += 1.0 / args.rate
         if now >= next_memory and now >= warmup_end:
@@ -266,6 +295,10 @@ def main() -> None:
             times = [t for t in times if t >= warmup_end]
             every = f", every {np.median(np.diff(times)):.1f} s (median)" if len(times) > 1 else ""
             print(f"  {name}: {len(times)} received{every}")
+    threads_after = thread_times(tracker.pid)
+    if threads_after and measured_sent:
+        print(f"  {args.node} threads, ms a frame sent on a CPU (+ waiting for one): "
+              f"{thread_report(threads_before, threads_after, measured_sent)}")
     print(f"  tracker RSS every 5 s (MB): {' '.join(f'{m:.0f}' for m in memory)}")
     print(f"  RSS growth first -> last: {memory[-1] - memory[0]:+.0f} MB" if len(memory) > 1 else "")
     for line in diagnostics.report():
