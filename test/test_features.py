@@ -211,6 +211,32 @@ def test_patch_descriptors_are_invariant_to_affine_brightness(photo_gray):
     assert np.mean(changed < shifted) > 0.97
 
 
+@pytest.mark.parametrize("stride", [1, 2, 4])
+def test_patch_descriptors_sampled_where_needed_equal_the_whole_map_sampled(photo_gray, stride):
+    """The descriptors are computed at the cells a sample touches; interpolating the whole map
+    (the grid_sample of DenseDescriptors) must give the same values and position gradients,
+    inside the image, at its corners and outside it (border clamping)."""
+    rng = np.random.default_rng(stride)
+    lazy = normalised_patch_descriptors(photo_gray, stride, torch.device("cpu"))
+    whole = DenseDescriptors(lazy.values, stride=stride)
+    xy = np.concatenate([rng.uniform(-8, 648, (400, 1)), rng.uniform(-8, 488, (400, 1))], axis=1)
+    xy = np.concatenate([xy, [[0, 0], [639, 479], [(stride - 1) / 2, (stride - 1) / 2]]])
+    weights = torch.from_numpy(rng.normal(size=9).astype(np.float32))
+    results = []
+    for dense in (lazy, whole):
+        at = torch.tensor(xy, dtype=torch.float32, requires_grad=True)
+        sampled = dense.sample(at)
+        (gradient,) = torch.autograd.grad((sampled * weights).sum(), at)
+        results.append((sampled.detach(), gradient))
+    (lazy_values, lazy_gradient), (whole_values, whole_gradient) = results
+    assert lazy_values.shape == (len(xy), 9)
+    # grid_sample's round trip through normalised coordinates moves a position by ~1e-5 px.
+    assert torch.allclose(lazy_values, whole_values, atol=5e-5)
+    # Exactly on the border (the last three) either one-sided slope is right; elsewhere they agree.
+    assert torch.allclose(lazy_gradient[:-3], whole_gradient[:-3], atol=1e-4 * float(whole_gradient.abs().max()))
+    assert float(whole_gradient.abs().max()) > 0.1  # the positions do move the descriptors
+
+
 MIRROR_CHANNELS = [2, 1, 0, 5, 4, 3, 8, 7, 6]  # (dy, dx) -> (dy, 2 - dx)
 
 

@@ -17,8 +17,17 @@ import torch
 import torch.nn.functional as F
 
 
+class DescriptorField(abc.ABC):
+    """Descriptors defined at every pixel position, for the dense-descriptor loss L_fd."""
+
+    @abc.abstractmethod
+    def sample(self, xy: torch.Tensor) -> torch.Tensor:
+        """Bilinearly interpolated descriptors (N, C) at pixel positions ``xy`` (N, 2);
+        differentiable in ``xy``, so a loss on them moves whatever produced the positions."""
+
+
 @dataclass
-class DenseDescriptors:
+class DenseDescriptors(DescriptorField):
     """A (C, Hd, Wd) descriptor map at ``stride`` pixels per cell.
 
     Cell k covers pixels [stride*k, stride*(k+1)); its centre is at pixel
@@ -29,8 +38,6 @@ class DenseDescriptors:
     stride: int = 1
 
     def sample(self, xy: torch.Tensor) -> torch.Tensor:
-        """Bilinearly interpolated descriptors (N, C) at pixel positions ``xy`` (N, 2);
-        differentiable in ``xy``, so a loss on them moves whatever produced the positions."""
         _, hd, wd = self.values.shape
         offset = (self.stride - 1) / 2.0
         gx = (xy[:, 0] - offset) / (self.stride * max(wd - 1, 1)) * 2 - 1
@@ -48,7 +55,7 @@ class FrameFeatures:
     descriptors: np.ndarray | torch.Tensor  # (N, D): uint8 bits (ORB) or float (learned)
     scores: np.ndarray  # (N,) detector response, higher is stronger
     image_size: tuple[int, int]  # (width, height)
-    dense: DenseDescriptors | None = None
+    dense: DescriptorField | None = None
     # Localisation uncertainty (pixels, 1 sigma) per keypoint: a pyramid detector's coarse
     # levels place keypoints less precisely. None = one pixel for all.
     sigmas: np.ndarray | None = None

@@ -2,7 +2,8 @@
 
 ORB has no dense descriptor head, so for the dense-descriptor loss this front-end provides
 locally normalised intensity patches (each cell's 3x3 neighbourhood of a smoothed image,
-zero-mean and unit-norm): cheap, illumination-invariant and smooth enough to interpolate.
+zero-mean and unit-norm): cheap, illumination-invariant and smooth enough to interpolate, and
+computed only where the loss samples them.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..parallel import in_background
-from .base import DenseDescriptors, FrameFeatures, FrontEnd, to_gray_uint8
+from .base import DescriptorField, FrameFeatures, FrontEnd, to_gray_uint8
 
 
 def mutual_ratio_matches(distances: np.ndarray, nearest: np.ndarray, backward: np.ndarray, ratio: float) -> np.ndarray:
@@ -28,24 +30,72 @@ def mutual_ratio_matches(distances: np.ndarray, nearest: np.ndarray, backward: n
     return np.stack([query[keep], best[keep]], axis=1).astype(np.int64).reshape(-1, 2)
 
 
-def normalised_patch_descriptors(gray: np.ndarray, stride: int, device: torch.device) -> DenseDescriptors:
-    """(9, H/stride, W/stride) zero-mean unit-norm 3x3 neighbourhoods of the smoothed image.
+_NEIGHBOURS = 3  # each cell's descriptor: its 3x3 neighbourhood of cells
+
+
+class NeighbourhoodDescriptors(DescriptorField):
+    """Zero-mean, unit-norm 3x3 neighbourhoods of a smoothed, ``stride``-times smaller image.
+
+    Tracking samples them at a few hundred keypoints a frame, so each sample computes the four
+    cells it interpolates between from the image, instead of every cell being computed up
+    front (a 640x480 frame's 76 800 cells cost the live tracker's prepare stage about 2 ms);
+    ``values`` gives the whole map, for inspection. Cell k's centre is at pixel
+    ``stride*k + (stride-1)/2``, as for :class:`DenseDescriptors`.
+    """
+
+    def __init__(self, small: torch.Tensor, stride: int):
+        self.stride = stride
+        self.shape = tuple(small.shape)  # (Hd, Wd) cells
+        padded = F.pad(small[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+        self._row_length = padded.shape[1]
+        self._flat = padded.reshape(-1)
+        offsets = torch.arange(_NEIGHBOURS)
+        # A cell's neighbourhood in the flat padded image, from its top-left neighbour's index.
+        self._neighbours = (offsets[:, None] * self._row_length + offsets[None, :]).reshape(-1).to(small.device)
+
+    def _cells(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """Descriptors (..., 9) of the cells at ``rows``, ``cols`` (long tensors, any shape)."""
+        values = self._flat[(rows * self._row_length + cols)[..., None] + self._neighbours]
+        values = values - values.mean(-1, keepdim=True)
+        return values / (torch.linalg.vector_norm(values, dim=-1, keepdim=True) + 1e-3)
+
+    @property
+    def values(self) -> torch.Tensor:
+        """The whole (9, Hd, Wd) map."""
+        hd, wd = self.shape
+        device = self._flat.device
+        rows = torch.arange(hd, device=device)[:, None].expand(hd, wd)
+        cols = torch.arange(wd, device=device)[None, :].expand(hd, wd)
+        return self._cells(rows, cols).permute(2, 0, 1)
+
+    def sample(self, xy: torch.Tensor) -> torch.Tensor:
+        hd, wd = self.shape
+        offset = (self.stride - 1) / 2.0
+        # Cell coordinates, held inside the map as grid_sample's border padding does.
+        x = ((xy[:, 0] - offset) / self.stride).clamp(0, wd - 1)
+        y = ((xy[:, 1] - offset) / self.stride).clamp(0, hd - 1)
+        x0 = x.detach().floor().clamp(max=max(wd - 2, 0)).long()
+        y0 = y.detach().floor().clamp(max=max(hd - 2, 0)).long()
+        x1, y1 = (x0 + 1).clamp(max=wd - 1), (y0 + 1).clamp(max=hd - 1)
+        corners = self._cells(torch.stack([y0, y0, y1, y1]), torch.stack([x0, x1, x0, x1]))  # (4, N, 9)
+        wx, wy = (x - x0)[:, None], (y - y0)[:, None]
+        top = corners[0] + wx * (corners[1] - corners[0])
+        bottom = corners[2] + wx * (corners[3] - corners[2])
+        return top + wy * (bottom - top)
+
+
+def normalised_patch_descriptors(gray: np.ndarray, stride: int, device: torch.device) -> NeighbourhoodDescriptors:
+    """ORB's dense descriptors of a grey image (see :class:`NeighbourhoodDescriptors`).
 
     Each cell is the mean of its stride x stride pixels (area resampling), so its value sits
-    at the cell centre as DenseDescriptors assumes; all in float, so brightness changes are
-    not rounded into the descriptors.
+    at the cell centre; all in float, so brightness changes are not rounded into the descriptors.
     """
     image = gray.astype(np.float32) * np.float32(1 / 255.0)
     h, w = gray.shape
     if stride > 1:
         image = cv2.resize(image, (w // stride, h // stride), interpolation=cv2.INTER_AREA)
     small = cv2.GaussianBlur(image, (0, 0), sigmaX=1.0 / stride)  # about one full-resolution pixel
-    padded = cv2.copyMakeBorder(small, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    h, w = small.shape
-    channels = np.stack([padded[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
-    channels -= channels.mean(axis=0, keepdims=True)
-    channels /= np.sqrt(np.einsum("kij,kij->ij", channels, channels))[None] + 1e-3
-    return DenseDescriptors(torch.from_numpy(channels).to(device), stride=stride)
+    return NeighbourhoodDescriptors(torch.from_numpy(small).to(device), stride)
 
 
 class OrbFrontEnd(FrontEnd):
