@@ -252,7 +252,7 @@ class Slam:
         """
         use_intra_op_threads(self.cfg.threads)
         start = time.perf_counter()
-        valid = float((frame.depth > 0).mean())
+        valid = np.count_nonzero(frame.depth > 0) / frame.depth.size
         finite = bool(np.isfinite(frame.depth).all())
         if valid < _MIN_VALID_DEPTH or not finite:
             reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"

@@ -201,6 +201,15 @@ def test_32fc1_invalid_depths_become_zero_and_are_counted():
     assert invalid == 4
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, -0.2])
+def test_one_invalid_32fc1_depth_among_good_ones_is_found(bad):
+    """Images without invalid depths skip the per-pixel mask; a single bad pixel must not."""
+    metres = np.full((48, 64), 1.25, dtype=np.float32)
+    metres[17, 33] = bad
+    depth, invalid = conv.depth_to_metres(raw_image(metres, "32FC1"))
+    assert invalid == 1 and depth[17, 33] == 0 and np.count_nonzero(depth) == 48 * 64 - 1
+
+
 def test_depth_image_round_trips_and_zeroes_what_16uc1_cannot_hold():
     metres = np.array([[0.5, 1.234, np.nan], [-1.0, 70.0, 3.0]])
     msg = conv.depth_image(metres, STAMP, "depth")

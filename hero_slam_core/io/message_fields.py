@@ -193,6 +193,8 @@ def _metres_per_unit(encoding: str, depth_scale: float | None) -> float:
 
 def _zero_invalid(depth: np.ndarray) -> tuple[np.ndarray, int]:
     """NaN, inf and negative depths set to 0 (missing), in place; with their count."""
+    if depth.min() >= 0 and depth.max() < np.inf:  # none (a NaN fails both): two cheap passes, no mask
+        return depth, 0
     invalid = ~np.isfinite(depth) | (depth < 0)
     count = int(invalid.sum())
     if count:
