@@ -483,6 +483,7 @@ def _correspondences_at(pixels: np.ndarray) -> Correspondences:
         ref_pixels=pixels.astype(np.float32), cur_pixels=pixels.astype(np.float32),
         ref_points=np.ones((n, 3), np.float32), inliers=np.ones(n, bool), relative=np.eye(4),
         ref_indices=np.arange(n), cur_indices=np.arange(n), cur_sigmas=np.ones(n, np.float32),
+        ref_keypoints=pixels.astype(np.float32),
     )
 
 

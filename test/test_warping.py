@@ -39,6 +39,7 @@ from hero_slam_core.tracking.gauss_newton import Linearisation, refine_pose
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import Tracker
 from hero_slam_core.tracking.warping import (
+    _PATCH_AXIS,
     WarpingTerm,
     _steepest_in_cells,
     textured_depth_slope,
@@ -411,18 +412,18 @@ def test_keypoint_centres_are_capped_and_grid_cells_fill_the_budget():
     rng = np.random.default_rng(0)
     pixels = np.stack([rng.integers(20, 140, 100), rng.integers(20, 100, 100)], 1).astype(np.float32)
     corr = Correspondences(pixels, pixels, np.ones((100, 3), np.float32), np.ones(100, bool), np.eye(4),
-                           np.arange(100), np.arange(100), np.ones(100, np.float32))
+                           np.arange(100), np.arange(100), np.ones(100, np.float32), pixels)
     centres, patches = {}, {}
     for cap in (None, 10):
         term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], n_patches=64, max_keypoint_patches=cap))
-        u, v, taken = term._keypoint_centres(ref, corr, 64, margin=4)
-        assert taken == len(u)  # all inside the margin
-        centres[cap] = np.stack([u.numpy(), v.numpy()], 1)
+        indices, taken = term._keypoint_rows(corr, 64)
+        assert taken == len(indices)
+        centres[cap] = pixels[indices]
         (patches[cap],) = term._prepare_patches(ref, corr, 64, [3])
     assert np.array_equal(centres[None], pixels[:64])  # no limit: the budget is all keypoints
     assert np.array_equal(centres[10], pixels[np.linspace(0, 99, 10).round().astype(int)])
-    lifted, _ = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._lift_patches(
-        ref, torch.from_numpy(centres[10][:, 0]), torch.from_numpy(centres[10][:, 1]), [3], None)
+    lifted, _, _ = WarpingTerm(WarpingConfig(losses=["rgb", "depth"]))._lift_patches(
+        ref, *torch.from_numpy(centres[10]).round().long().T, [3], None)
     cells = patches[10]["scale"][lifted:]  # after the keypoint patches: the cells' 54 at most
     assert 30 <= len(cells) <= 54
     assert len(patches[None]["scale"]) <= 64
@@ -438,21 +439,57 @@ def test_patches_lifted_apart_equal_patches_lifted_together():
     rng = np.random.default_rng(1)
     pixels = np.stack([rng.integers(20, 140, 30), rng.integers(20, 100, 30)], 1).astype(np.float32)
     corr = Correspondences(pixels, pixels, np.ones((30, 3), np.float32), np.ones(30, bool), np.eye(4),
-                           np.arange(30), np.arange(30), np.ones(30, np.float32))
+                           np.arange(30), np.arange(30), np.ones(30, np.float32), pixels)
     motion = torch.tensor(se3_exp(np.array([0.01, -0.02, 0.005, 0.004, 0.0, -0.003])), dtype=torch.float32)
     term = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], max_keypoint_patches=12))
     for depth_motion in (None, motion):
         split = term._prepare_patches(ref, corr, 80, [3, 5], depth_motion)
         margin = 5 // 2 * term.cfg.patch_stride + term.cfg.normal_step + 1
-        u, v, taken = term._keypoint_centres(ref, corr, 80, margin)
+        indices, taken = term._keypoint_rows(corr, 80)
+        u, v = torch.from_numpy(pixels[indices]).round().long().T
+        assert bool(((u >= margin) & (u < 160 - margin) & (v >= margin) & (v < 120 - margin)).all())
         cu, cv = _steepest_in_cells(textured_depth_slope(ref, margin), 80 - taken, margin)
-        count, together = term._lift_patches(ref, torch.cat([u, cu[:80 - taken]]), torch.cat([v, cv[:80 - taken]]),
+        count, together, _ = term._lift_patches(ref, torch.cat([u, cu[:80 - taken]]), torch.cat([v, cv[:80 - taken]]),
                                              [3, 5], depth_motion)
         assert len(split) == 2 and count > 40
         for mine, theirs in zip(split, together):
             assert mine.keys() == theirs.keys()
             for key in mine:
                 assert torch.equal(mine[key], theirs[key]), key
+
+
+def test_keypoint_patches_kept_per_reference_follow_each_frames_inliers():
+    """Every reference keypoint's patches are lifted once per reference and keypoint array;
+    frames with other inliers, and a denser detection of the same reference (another keypoint
+    array, as a dense retry makes), get exactly the patches lifted around their own centres
+    (those inside the margin), first in their patch set."""
+    ref = DeviceFrame.from_frame(room_frame(REF_POSE, 0), torch.device("cpu"))
+    rng = np.random.default_rng(2)
+
+    def correspondences(keypoints, matched, inliers):
+        n = len(matched)
+        return Correspondences(keypoints[matched], keypoints[matched], np.ones((n, 3), np.float32), inliers, np.eye(4),
+                               matched, np.arange(n), np.ones(n, np.float32), keypoints)
+
+    sparse = np.stack([rng.uniform(0, 160, 60), rng.uniform(0, 120, 60)], 1).astype(np.float32)  # some near the border
+    dense = np.stack([rng.uniform(10, 150, 90), rng.uniform(10, 110, 90)], 1).astype(np.float32)
+    frames = [correspondences(sparse, rng.permutation(60)[:40], rng.random(40) < 0.8) for _ in range(3)]
+    frames.append(correspondences(dense, rng.permutation(90)[:50], np.ones(50, bool)))
+    reused = WarpingTerm(WarpingConfig(losses=["rgb", "depth"], max_keypoint_patches=12))
+    margin = 3 // 2 * reused.cfg.patch_stride + reused.cfg.normal_step + 1
+    for corr in frames:
+        (mine,) = reused._prepare_patches(ref, corr, 40, [3])
+        assert reused._table_source[1] is corr.ref_keypoints and len(reused._tables) == 1
+        indices, _ = reused._keypoint_rows(corr, 40)
+        u, v = torch.from_numpy(corr.ref_keypoints[indices]).round().long().T
+        inside = (u >= margin) & (u < 160 - margin) & (v >= margin) & (v < 120 - margin)
+        count, (theirs,), _ = WarpingTerm(reused.cfg)._lift_patches(ref, u[inside], v[inside], [3], None)
+        assert count >= 6
+        for key in theirs:
+            axis = _PATCH_AXIS.get(key, 0)
+            assert torch.equal(mine[key].narrow(axis, 0, count), theirs[key]), key
+    rows, _ = next(iter(reused._tables.values()))
+    assert (rows >= 0).sum() > 60  # most of the denser keypoints lifted, in one go
 
 
 def test_kept_cell_patches_stay_as_lifted():

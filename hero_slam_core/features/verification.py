@@ -36,6 +36,7 @@ class Correspondences:
     ref_indices: np.ndarray  # (M,) keypoint indices in the reference features
     cur_indices: np.ndarray  # (M,) keypoint indices in the current features
     cur_sigmas: np.ndarray  # (M,) localisation sigma (pixels) of the current keypoints
+    ref_keypoints: np.ndarray  # (K, 2) float32 all the reference's keypoints, which ref_indices index
 
     @property
     def n_inliers(self) -> int:
@@ -112,7 +113,7 @@ def verify_matches(
     ).astype(np.float32).reshape(-1, 3)
     result = Correspondences(
         ref_px, cur_px, points, np.zeros(len(matches), dtype=bool), None, matches[:, 0], matches[:, 1],
-        current.keypoint_sigmas(matches[:, 1]),
+        current.keypoint_sigmas(matches[:, 1]), reference.keypoints,
     )
     if len(matches) < max(_MIN_POINTS, min_inliers):
         return result

@@ -136,6 +136,10 @@ class WarpingTerm(TrackingTerm):
         # The grid cells' patches by margin, count, sizes and the reference's depth motion: with
         # the keypoint patches capped, the count is the same on most frames of a reference.
         self._cells: dict[tuple, tuple[int, list[dict[str, torch.Tensor]]]] = {}
+        # Every reference keypoint's patches, by margin, sizes and depth motion (see _keypoint_table),
+        # kept for the reference's frame and keypoint array.
+        self._table_source: tuple[DeviceFrame, np.ndarray] | None = None
+        self._tables: dict[tuple, tuple[np.ndarray, list[dict[str, torch.Tensor]]]] = {}
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -181,25 +185,39 @@ class WarpingTerm(TrackingTerm):
         self._ready = self._kp is not None or bool(self._patches)
         return self._ready
 
-    def _keypoint_centres(self, ref: DeviceFrame, corr, count: int, margin: int
-                          ) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """Verified keypoints as patch centres (textured and matched; at most
-        ``max_keypoint_patches`` and ``count``, taken evenly from their list) that lie ``margin``
-        inside the image, and how many were taken before that test (what they cost of the budget)."""
-        device = ref.depth.device
+    def _keypoint_rows(self, corr, count: int) -> tuple[np.ndarray, int]:
+        """The verified keypoints that centre patches (textured and matched; at most
+        ``max_keypoint_patches`` and ``count``, taken evenly from their list), as indices into
+        the reference's keypoints, and how many were taken (what they cost of the budget)."""
         if corr is None:
-            empty = torch.zeros(0, dtype=torch.long, device=device)
-            return empty, empty, 0
-        h, w = ref.depth.shape
-        pixels = corr.ref_pixels[corr.inliers]
+            return np.zeros(0, dtype=np.int64), 0
+        indices = corr.ref_indices[corr.inliers]
         cap = self.cfg.max_keypoint_patches
-        if cap is not None and len(pixels) > cap:
-            pixels = pixels[np.linspace(0, len(pixels) - 1, cap).round().astype(np.int64)]
-        pixels = pixels[:count]
-        px = torch.from_numpy(pixels).to(device).round().long()
-        u, v = px[:, 0], px[:, 1]
-        inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
-        return u[inside], v[inside], len(pixels)
+        if cap is not None and len(indices) > cap:
+            indices = indices[np.linspace(0, len(indices) - 1, cap).round().astype(np.int64)]
+        indices = indices[:count]
+        return indices, len(indices)
+
+    def _keypoint_table(self, ref: DeviceFrame, keypoints: np.ndarray, margin: int, sizes: list[int],
+                        depth_motion: torch.Tensor | None) -> tuple[np.ndarray, list[dict[str, torch.Tensor]]]:
+        """Patches around every keypoint of the reference (rounded to its pixel) that lies
+        ``margin`` inside the image, lifted once per reference: which of them centre a frame's
+        patches changes from frame to frame, and lifting a few costs as many tensor operations
+        as lifting all (1.8 of a feature_metric frame's 2.4 ms of patch preparation). Returns
+        each keypoint's row in the lifted patches (-1: too near the border, or no usable plane)."""
+        if self._table_source is None or self._table_source[0] is not ref or self._table_source[1] is not keypoints:
+            self._table_source, self._tables = (ref, keypoints), {}
+        key = (margin, tuple(sizes), None if depth_motion is None else tuple(depth_motion.flatten().tolist()))
+        if key not in self._tables:
+            h, w = ref.depth.shape
+            px = torch.from_numpy(np.ascontiguousarray(keypoints, np.float32)).to(ref.depth.device).round().long()
+            u, v = px[:, 0], px[:, 1]
+            inside = ((u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)).nonzero()[:, 0]
+            count, patches, kept = self._lift_patches(ref, u[inside], v[inside], sizes, depth_motion)
+            rows = np.full(len(keypoints), -1, dtype=np.int64)
+            rows[inside[kept].cpu().numpy()] = np.arange(count)
+            self._tables[key] = rows, patches
+        return self._tables[key]
 
     def _cell_patches(self, ref: DeviceFrame, count: int, margin: int, sizes: list[int],
                       depth_motion: torch.Tensor | None) -> tuple[int, list[dict[str, torch.Tensor]]]:
@@ -217,7 +235,7 @@ class WarpingTerm(TrackingTerm):
             if margin not in self._slopes:
                 self._slopes[margin] = textured_depth_slope(ref, margin)
             u, v = _steepest_in_cells(self._slopes[margin], count, margin)
-            self._cells[key] = self._lift_patches(ref, u[:count], v[:count], sizes, depth_motion)
+            self._cells[key] = self._lift_patches(ref, u[:count], v[:count], sizes, depth_motion)[:2]
         return self._cells[key]
 
     def _prepare_patches(
@@ -226,8 +244,15 @@ class WarpingTerm(TrackingTerm):
         """``count`` patches of each size (samples ``patch_stride`` pixels apart): verified
         keypoints first, then grid cells; none with too few usable centres."""
         margin = max(sizes) // 2 * self.cfg.patch_stride + self.cfg.normal_step + 1
-        u, v, taken = self._keypoint_centres(ref, corr, count, margin)
-        parts = [self._lift_patches(ref, u, v, sizes, depth_motion)] if len(u) else []
+        indices, taken = self._keypoint_rows(corr, count)
+        parts = []
+        if taken:
+            table_rows, table = self._keypoint_table(ref, corr.ref_keypoints, margin, sizes, depth_motion)
+            rows = table_rows[indices]
+            rows = torch.from_numpy(rows[rows >= 0]).to(ref.depth.device)
+            if len(rows):
+                parts.append((len(rows), [{key: value.index_select(_PATCH_AXIS.get(key, 0), rows)
+                                           for key, value in patches.items()} for patches in table]))
         if count > taken:
             parts.append(self._cell_patches(ref, count - taken, margin, sizes, depth_motion))
         if sum(n for n, _ in parts) < _MIN_PATCHES:
@@ -238,9 +263,10 @@ class WarpingTerm(TrackingTerm):
                 for i in range(len(sizes))]
 
     def _lift_patches(self, ref: DeviceFrame, u: torch.Tensor, v: torch.Tensor, sizes: list[int],
-                      depth_motion: torch.Tensor | None) -> tuple[int, list[dict[str, torch.Tensor]]]:
+                      depth_motion: torch.Tensor | None) -> tuple[int, list[dict[str, torch.Tensor]], torch.Tensor]:
         """Patches of each size around centres (u, v), lifted onto their depth planes: those
-        with valid normals and depth that face the camera, and how many. With the reference's
+        with valid normals and depth that face the camera, how many, and which centres they are
+        (a boolean mask). With the reference's
         ``depth_motion`` the planes and measured points, lifted in its depth camera, are moved
         into its colour camera (whose pose the reference's is), and the plane points are those
         on the colour pixels' rays. Each patch is computed on its own, so patches lifted apart
@@ -277,7 +303,7 @@ class WarpingTerm(TrackingTerm):
                 "intensity_centred": intensity - intensity.mean(1, keepdim=True),
                 "scale": centre_z,
             })
-        return len(u), patches
+        return len(u), patches, ok
 
     # ------------------------------------------------------------------- losses
     def _refresh_visibility(self, pose: np.ndarray) -> None:
