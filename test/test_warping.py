@@ -324,6 +324,35 @@ def test_cost_only_linearisation_has_the_same_residuals_and_ends_the_refinement(
     assert asked == [True, True, True, False]
 
 
+def test_losses_at_the_refined_pose_reuse_its_last_warp():
+    """The refinement returns a pose it linearised; the losses there (scoring, no gradient)
+    take that linearisation's keypoint projection and patch warp instead of recomputing them,
+    and equal what a fresh evaluation gives. A pose that carries a gradient is warped anew."""
+    frame, context, truth = warping_context("tum_case_1")
+    cfg = WarpingConfig(n_patches=128, gn_patches=128, patch_sizes=[3], gn_patch_size=3)
+    term = WarpingTerm(cfg)
+    assert term.prepare(frame, context)
+    refined, accepted = refine_pose(perturbed(truth, 0.1), term.linearise, 3)
+    assert accepted >= 1 and np.array_equal(term._linearised.pose, refined.double().numpy())
+    projected = []
+    original = term._project_patch
+    term._project_patch = lambda *args: projected.append(1) or original(*args)
+    with torch.no_grad():
+        reused = term.losses(refined)
+    assert not projected
+    linearised, term._linearised = term._linearised, None
+    expected = term.losses(refined)  # recomputed, with the same occlusion tests
+    assert projected and reused.keys() == expected.keys() == {"kp", "feat", "w_rgb", "w_depth"}
+    projected.clear()
+    term._linearised = linearised
+    for key in expected:
+        assert float(reused[key]) == pytest.approx(float(expected[key]), rel=1e-4), key
+    moving = refined.clone().requires_grad_(True)
+    total = sum(term.losses(moving).values())
+    (gradient,) = torch.autograd.grad(total, moving)
+    assert projected and float(gradient.abs().sum()) > 0
+
+
 @pytest.mark.parametrize("pair_id", PAIR_IDS)
 def test_tracker_refines_the_verified_pose_on_real_pairs(pair_id):
     """What the tracker does: Levenberg-Marquardt from the verified PnP pose, then one loss

@@ -77,6 +77,16 @@ class WarpedPatch(NamedTuple):
     visible: torch.Tensor  # (N,) patches inside, on valid depth, not occluded
 
 
+class Linearised(NamedTuple):
+    """What the last linearisation computed at a pose, for the losses at that same pose (the
+    refinement's result, scored next): the keypoints' projection and the refinement patches' warp."""
+
+    pose: np.ndarray  # (4, 4) host pose
+    keypoints: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None  # u, v, z of the reprojected keypoints
+    patch: dict[str, torch.Tensor] | None  # the refinement patch set, and its warp
+    warped: WarpedPatch | None
+
+
 def depth_normals(frame: DeviceFrame, u: torch.Tensor, v: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit normals (N, 3) facing the camera from central differences of back-projected depth,
     and a validity mask (all four neighbours have depth)."""
@@ -145,6 +155,7 @@ class WarpingTerm(TrackingTerm):
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
         self._ready = False
         self._mask_pose = None
+        self._linearised: Linearised | None = None
         ref, corr = context.reference, context.correspondences
         if ref is None or context.reference_pose is None or not self.enabled:
             return False
@@ -318,13 +329,29 @@ class WarpingTerm(TrackingTerm):
         self._mask_pose = pose
 
     def losses(self, pose: torch.Tensor) -> dict[str, torch.Tensor]:
-        self._refresh_visibility(to_host(pose))
-        relative = invert_pose(pose) @ self._ref_pose  # reference camera -> current camera
-        rotation, translation = relative[:3, :3], relative[:3, 3]
+        host = to_host(pose)
+        self._refresh_visibility(host)
+        # Where the refinement ended, its last linearisation already projected the keypoints and
+        # warped the patches it shares with the losses (without a gradient to carry, they serve).
+        reuse = self._linearised
+        if reuse is None or pose.requires_grad or not np.array_equal(reuse.pose, host):
+            reuse = Linearised(host, None, None, None)
+        moved = None  # reference camera -> current camera, (rotation, translation), when needed
+
+        def motion() -> tuple[torch.Tensor, torch.Tensor]:
+            nonlocal moved
+            if moved is None:
+                relative = invert_pose(pose) @ self._ref_pose
+                moved = relative[:3, :3], relative[:3, 3]
+            return moved
+
         out: dict[str, torch.Tensor] = {}
         if self._kp is not None:
             points, target, sigma = self._kp
-            u, v, z = project_xyz(self._frame.camera, *transform_points(rotation, translation, points))
+            if reuse.keypoints is not None:
+                u, v, z = reuse.keypoints
+            else:
+                u, v, z = project_xyz(self._frame.camera, *transform_points(*motion(), points))
             if "kp" in self.enabled:
                 # In units of each keypoint's localisation sigma, so coarse pyramid levels count less.
                 distance = torch.sqrt((u - target[:, 0]) ** 2 + (v - target[:, 1]) ** 2 + 1e-12) / sigma
@@ -336,7 +363,8 @@ class WarpingTerm(TrackingTerm):
         if self._patches:
             rgb_terms, depth_terms = [], []
             for patch in self._patches:
-                rgb_loss, depth_loss = self._patch_losses(patch, rotation, translation)
+                warped = reuse.warped if patch is reuse.patch else self._project_patch(patch, *motion())
+                rgb_loss, depth_loss = self._patch_losses(patch, warped)
                 rgb_terms.append(rgb_loss)
                 depth_terms.append(depth_loss)
             if "rgb" in self.enabled:
@@ -381,8 +409,7 @@ class WarpingTerm(TrackingTerm):
         visible = inside.detach() & patch["consistent"]
         return WarpedPatch(moved_plane, u, v, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
 
-    def _patch_losses(self, patch, rotation, translation) -> tuple[torch.Tensor, torch.Tensor]:
-        warped = self._project_patch(patch, rotation, translation)
+    def _patch_losses(self, patch, warped: WarpedPatch) -> tuple[torch.Tensor, torch.Tensor]:
         scale = patch["scale"][:, None]
         # A channel-first view of the (H, W, 3) colour: sampling it costs far less than a copy.
         colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.u.shape).movedim(0, -1)
@@ -406,11 +433,11 @@ class WarpingTerm(TrackingTerm):
         relative = to_tensor(invert_pose(host) @ self._ref_host, pose)  # no gradient needed: on the host
         rotation, translation = relative[:3, :3], relative[:3, 3]
         camera = self._frame.camera
-        parts = []
+        parts, keypoints, warped = [], None, None
         if self._kp is not None and "kp" in self.enabled:
             points, target, sigma = self._kp
             moved = transform_points(rotation, translation, points)
-            u, v, z = project_xyz(camera, *moved)
+            u, v, z = keypoints = project_xyz(camera, *moved)
             scale = sigma * self.cfg.gn_sigma_kp_px
             rows = None
             if jacobian:  # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1)
@@ -447,4 +474,5 @@ class WarpingTerm(TrackingTerm):
                 if jacobians is not None:
                     rows = ((depth_jacobian(moved) - jacobians[:, -1]) / scale).reshape(6, -1)
                 parts.append(Linearisation(residual.reshape(-1), rows, self.cfg.gn_huber, visible))
+        self._linearised = Linearised(host, keypoints, self._gn_patches[-1] if warped is not None else None, warped)
         return Linearisation.concatenate(parts)
