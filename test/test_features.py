@@ -305,7 +305,7 @@ def pair_results(orb):
             ref, cur = load_pair(pair_id)
             a, b = orb.detect(ref.color), orb.detect(cur.color)
             matches = orb.match(a, b)
-            out[pair_id] = (ref, cur, a, b, matches, verify_matches(a, b, matches, ref.depth, ref.camera))
+            out[pair_id] = (ref, cur, a, b, matches, verify_matches(a, b, matches, keypoint_depths(a.keypoints, ref.depth), ref.camera))
         return out[pair_id]
 
     return get
@@ -351,7 +351,7 @@ def test_shuffled_matches_are_not_verified(pair_results):
     ref, _, a, b, matches, _ = pair_results("tum_case_1")
     rng = np.random.default_rng(0)
     shuffled = np.stack([matches[:, 0], rng.permutation(matches[:, 1])], axis=1)
-    corr = verify_matches(a, b, shuffled, ref.depth, ref.camera)
+    corr = verify_matches(a, b, shuffled, keypoint_depths(a.keypoints, ref.depth), ref.camera)
     assert not corr.verified and corr.relative is None and corr.n_inliers == 0
     assert len(corr.ref_points) > 400  # the matches were there, just inconsistent
 
@@ -359,9 +359,9 @@ def test_shuffled_matches_are_not_verified(pair_results):
 def test_too_few_matches_are_not_verified(pair_results):
     ref, _, a, b, _, corr = pair_results("tum_case_1")
     good = np.stack([corr.ref_indices[corr.inliers], corr.cur_indices[corr.inliers]], axis=1)[:10]
-    few = verify_matches(a, b, good, ref.depth, ref.camera, min_inliers=15)
+    few = verify_matches(a, b, good, keypoint_depths(a.keypoints, ref.depth), ref.camera, min_inliers=15)
     assert not few.verified and few.n_inliers == 0 and len(few.inliers) == 10 and not few.inliers.any()
-    assert verify_matches(a, b, good, ref.depth, ref.camera, min_inliers=8).verified
+    assert verify_matches(a, b, good, keypoint_depths(a.keypoints, ref.depth), ref.camera, min_inliers=8).verified
 
 
 @pytest.fixture(scope="module")
@@ -388,7 +388,7 @@ def exact_scene():
 def test_verify_recovers_exact_pose_and_outliers(exact_scene):
     ref, cur, depth, truth, corrupt, points = exact_scene
     matches = np.stack([np.arange(len(ref)), np.arange(len(cur))], axis=1)
-    corr = verify_matches(ref, cur, matches, depth, FR3)
+    corr = verify_matches(ref, cur, matches, keypoint_depths(ref.keypoints, depth), FR3)
     assert corr.verified
     metres, degrees = pose_error(corr.relative, truth)
     assert metres < 1e-4 and degrees < 1e-3  # exact data: float32 rounding only
@@ -402,7 +402,7 @@ def test_verify_refines_to_the_least_squares_pose_under_pixel_noise(exact_scene)
     ref, cur, depth, truth, corrupt, _ = exact_scene
     noisy = features(cur.keypoints + np.random.default_rng(3).normal(0, 0.5, cur.keypoints.shape))
     matches = np.stack([np.arange(len(ref)), np.arange(len(cur))], axis=1)
-    corr = verify_matches(ref, noisy, matches, depth, FR3)
+    corr = verify_matches(ref, noisy, matches, keypoint_depths(ref.keypoints, depth), FR3)
     assert corr.verified and np.array_equal(corr.inliers, ~corrupt)
     inl = corr.inliers
 
@@ -431,7 +431,7 @@ def test_verify_drops_matches_without_reference_depth(exact_scene):
         u, v = ref.keypoints[i].astype(int)
         holed[v + 1, u] = 0.0
     matches = np.stack([np.arange(120), np.arange(120)], axis=1)
-    corr = verify_matches(ref, cur, matches, holed, FR3)
+    corr = verify_matches(ref, cur, matches, keypoint_depths(ref.keypoints, holed), FR3)
     kept = np.setdiff1d(np.arange(120), lost)
     assert np.array_equal(corr.ref_indices, kept) and np.array_equal(corr.cur_indices, kept)
     assert corr.verified and pose_error(corr.relative, truth)[0] < 1e-4
@@ -447,7 +447,8 @@ def test_verify_drops_matches_without_reference_depth(exact_scene):
 def test_verify_needs_min_inliers_and_six_points(exact_scene, count, min_inliers, verified):
     ref, cur, depth, truth, corrupt, _ = exact_scene
     clean = np.flatnonzero(~corrupt)[:count]
-    corr = verify_matches(ref, cur, np.stack([clean, clean], axis=1), depth, FR3, min_inliers=min_inliers)
+    corr = verify_matches(ref, cur, np.stack([clean, clean], axis=1), keypoint_depths(ref.keypoints, depth), FR3,
+                          min_inliers=min_inliers)
     assert corr.verified is verified
     assert corr.n_inliers == (count if verified else 0)
     if verified:
@@ -469,12 +470,12 @@ def test_verify_counts_the_inliers_of_the_refined_pose_not_of_the_ransac_consens
     sigmas[clean[20:]] = 2.0
     coarse = FrameFeatures(shifted, cur.descriptors, cur.scores, cur.image_size, sigmas=sigmas)
     matches = np.stack([clean, clean], axis=1)
-    corr = verify_matches(ref, coarse, matches, depth, FR3, min_inliers=30)
+    corr = verify_matches(ref, coarse, matches, keypoint_depths(ref.keypoints, depth), FR3, min_inliers=30)
     assert corr.verified and corr.n_inliers == 50
     metres, degrees = pose_error(corr.relative, truth)
     assert metres < 0.04 and degrees < 1.0  # biased by the 4 px offsets (the motion: 10 cm)
     # The refined count is what min_inliers tests: 50 consistent matches do not pass 51.
-    assert not verify_matches(ref, coarse, matches, depth, FR3, min_inliers=51).verified
+    assert not verify_matches(ref, coarse, matches, keypoint_depths(ref.keypoints, depth), FR3, min_inliers=51).verified
 
 
 def _correspondences_at(pixels: np.ndarray) -> Correspondences:
@@ -502,7 +503,7 @@ def test_inlier_spread_tells_a_crowded_cluster_from_a_covered_image():
 
 def test_verify_with_no_matches():
     corr = verify_matches(features(np.zeros((0, 2))), features(np.zeros((0, 2))), np.zeros((0, 2), np.int64),
-                          np.ones((480, 640), np.float32), FR3)
+                          np.zeros(0, np.float32), FR3)
     assert not corr.verified and corr.n_inliers == 0 and corr.ref_points.shape == (0, 3)
 
 
@@ -524,7 +525,7 @@ def test_verify_recovers_known_pose_of_a_warped_real_photo():
         warped = cv2.warpPerspective(image, homography, (640, 480), flags=cv2.INTER_LINEAR)
         a, b = orb.detect(image), orb.detect(warped)
         matches = orb.match(a, b)
-        corr = verify_matches(a, b, matches, depth, FR3)
+        corr = verify_matches(a, b, matches, keypoint_depths(a.keypoints, depth), FR3)
         assert corr.verified and corr.n_inliers > 0.9 * len(matches) > 400
         metres, degrees = pose_error(corr.relative, truth)
         translations.append(metres)

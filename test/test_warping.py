@@ -22,7 +22,11 @@ from hero_slam_core.config import (
 from hero_slam_core.datasets.base import Frame
 from hero_slam_core.errors import ConfigError
 from hero_slam_core.features.orb import OrbFrontEnd
-from hero_slam_core.features.verification import Correspondences, verify_matches
+from hero_slam_core.features.verification import (
+    Correspondences,
+    keypoint_depths,
+    verify_matches,
+)
 from hero_slam_core.field import SceneField
 from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
@@ -66,7 +70,8 @@ def prepared(pair_id: str):
         ref, cur = load_pair(pair_id)
         front_end = OrbFrontEnd()
         f_ref, f_cur = front_end.detect(ref.color), front_end.detect(cur.color)
-        corr = verify_matches(f_ref, f_cur, front_end.match(f_ref, f_cur), ref.depth, ref.camera)
+        corr = verify_matches(f_ref, f_cur, front_end.match(f_ref, f_cur), keypoint_depths(f_ref.keypoints, ref.depth),
+                              ref.camera)
         _PREPARED[pair_id] = (ref, cur, corr, f_cur)
     return _PREPARED[pair_id]
 

@@ -94,15 +94,18 @@ def verify_matches(
     reference: FrameFeatures,
     current: FrameFeatures,
     matches: np.ndarray,
-    reference_depth: np.ndarray,
+    reference_depths: np.ndarray,
     camera: PinholeCamera,
     threshold_px: float = 3.0,
     iterations: int = 200,
     min_inliers: int = 15,
     seed: int = 0,
 ) -> Correspondences:
-    """RANSAC PnP (AP3P minimal sets, Levenberg-Marquardt refinement on the inliers)."""
-    z = keypoint_depths(reference.keypoints[matches[:, 0]], reference_depth) if len(matches) else np.zeros(0)
+    """RANSAC PnP (AP3P minimal sets, Levenberg-Marquardt refinement on the inliers).
+
+    ``reference_depths`` (K,): :func:`keypoint_depths` of every reference keypoint, worked out
+    once per reference (a tracked frame is matched against one reference many times)."""
+    z = reference_depths[matches[:, 0]] if len(matches) else np.zeros(0, np.float32)
     keep = z > 0
     matches = matches[keep]
     ref_px = reference.keypoints[matches[:, 0]].astype(np.float32)

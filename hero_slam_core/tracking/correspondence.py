@@ -17,7 +17,7 @@ import torch
 
 from ..config import FeatureConfig
 from ..features.base import FrameFeatures, FrontEnd
-from ..features.verification import Correspondences, verify_matches
+from ..features.verification import Correspondences, keypoint_depths, verify_matches
 from ..frames import DeviceFrame
 from .tracker import offset_motion
 
@@ -37,6 +37,11 @@ class PosedView:
     @property
     def frame_id(self) -> int:
         return self.frame.index
+
+    @cached_property
+    def keypoint_depths(self) -> np.ndarray:
+        """Depth at each of its keypoints (0: none usable), for lifting its matches."""
+        return keypoint_depths(self.features.keypoints, self.depth)
 
     @cached_property
     def depth_motion(self) -> torch.Tensor | None:
@@ -91,7 +96,7 @@ class FeatureAssociation:
     def verify(self, view: PosedView, features: FrameFeatures, matches: np.ndarray, min_inliers: int | None = None
                ) -> Association:
         corr = verify_matches(
-            view.features, features, matches, view.depth, view.frame.camera,
+            view.features, features, matches, view.keypoint_depths, view.frame.camera,
             threshold_px=self.cfg.ransac_threshold_px, iterations=self.cfg.ransac_iterations,
             min_inliers=self.cfg.min_inliers if min_inliers is None else min_inliers, seed=self.seed,
         )
