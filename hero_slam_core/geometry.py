@@ -8,6 +8,7 @@ poses in float64 on the host, see ``_array_module``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import cv2
@@ -110,6 +111,8 @@ def so3_log(rotation: Array) -> Array:
 
 def se3_exp(xi: Array) -> Array:
     """Exponential map of twist ``[omega, v]`` (..., 6) -> pose (..., 4, 4)."""
+    if isinstance(xi, np.ndarray) and xi.shape == (6,):
+        return _se3_exp_single(xi)
     omega, v = xi[..., :3], xi[..., 3:]
     theta2 = (omega * omega).sum(-1)
     a, b, c = _angle_coefficients(theta2)
@@ -120,6 +123,31 @@ def se3_exp(xi: Array) -> Array:
     jac = eye + b[..., None, None] * k + c[..., None, None] * kk
     translation = (jac @ v[..., None])[..., 0]
     return compose_rt(rotation, translation)
+
+
+def _se3_exp_single(xi: np.ndarray) -> np.ndarray:
+    """:func:`se3_exp` of one host twist in Python floats (K = skew(omega), K^2 written out): a
+    Levenberg-Marquardt step's exponential took 94 us through the batched numpy path, forty calls
+    on 0-d arrays."""
+    wx, wy, wz, vx, vy, vz = xi.tolist()
+    xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
+    theta2 = xx + yy + zz
+    if theta2 < _SMALL_ANGLE**2:
+        a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1.0 / 6 - theta2 / 120
+    else:
+        theta = math.sqrt(theta2)
+        sin = math.sin(theta)
+        a, b, c = sin / theta, (1 - math.cos(theta)) / theta2, (theta - sin) / (theta2 * theta)
+
+    def matrix(first: float, second: float) -> list[list[float]]:
+        """I + first K + second K^2."""
+        return [[1 - second * (yy + zz), -first * wz + second * xy, first * wy + second * xz],
+                [first * wz + second * xy, 1 - second * (xx + zz), -first * wx + second * yz],
+                [-first * wy + second * xz, first * wx + second * yz, 1 - second * (xx + yy)]]
+
+    jac = matrix(b, c)
+    rows = [[*row, r[0] * vx + r[1] * vy + r[2] * vz] for row, r in zip(matrix(a, b), jac)]
+    return np.array([*rows, [0.0, 0.0, 0.0, 1.0]])
 
 
 def se3_log(pose: Array) -> Array:

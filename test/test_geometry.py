@@ -157,8 +157,10 @@ def test_the_pose_algebra_on_host_arrays_matches_torch():
     np.testing.assert_allclose(host, poses.numpy(), atol=1e-12)
     np.testing.assert_allclose(se3_log(host), xi.numpy(), atol=1e-9)
     np.testing.assert_allclose(invert_pose(host[3]) @ host[3], np.eye(4), atol=1e-12)
-    single = se3_exp(xi[0].numpy())  # one twist: scalars inside, a (4, 4) array out
+    single = se3_exp(xi[0].numpy())  # one twist: Python floats inside, a (4, 4) array out
     assert isinstance(single, np.ndarray) and single.shape == (4, 4)
+    for twist, batched in zip(xi.numpy(), host):  # large angles and ones under the Taylor threshold
+        np.testing.assert_allclose(se3_exp(twist), batched, rtol=0, atol=1e-15)
     drifted = poses.clone()
     drifted[:, :3, :3] = drifted[:, :3, :3] * 1.01 + 0.005
     np.testing.assert_allclose(orthonormalise(drifted.numpy()), orthonormalise(drifted).numpy(), atol=1e-12)

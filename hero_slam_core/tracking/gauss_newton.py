@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..geometry import orthonormalise, se3_exp, to_host, to_tensor
+from ..geometry import se3_exp, to_host, to_tensor
 
 
 @dataclass
@@ -106,10 +106,10 @@ def refine_pose(
     """Levenberg-Marquardt from ``pose``; returns the refined pose and the accepted steps.
 
     A step is kept only when the robust cost falls; a rejected step raises the damping, so the
-    result is never worse (by this cost) than the start, and it is a pose that was linearised
-    (each candidate is re-projected onto SO(3) before it is tried, so a term may keep what it
-    computed there). An accepted step below ``converged`` (radians and metres: 0.1 mm) ends the
-    refinement: the next would change nothing visible.
+    result is never worse (by this cost) than the start, and it is a pose that was linearised, so
+    a term may keep what it computed there (exp of a twist is a rotation to rounding; the caller
+    re-projects its final pose onto SO(3)). An accepted step below ``converged`` (radians and
+    metres: 0.1 mm) ends the refinement: the next would change nothing visible.
     ``linearise(pose, jacobian=False)`` may leave the Jacobian out: the last step's trial pose
     is only judged by its cost (a third of a linearisation's work saved).
     """
@@ -129,7 +129,7 @@ def refine_pose(
         step = to_host(torch.linalg.solve(hessian + damping * torch.diag(diagonal), -gradient))
         if not np.isfinite(step).all():
             break
-        candidate_host = orthonormalise(host @ se3_exp(step))
+        candidate_host = host @ se3_exp(step)
         candidate = to_tensor(candidate_host, pose)
         trial = linearise(candidate, jacobian=iteration < iterations - 1)
         trial_cost = trial.cost() if trial is not None else float("inf")
