@@ -336,22 +336,15 @@ class WarpingTerm(TrackingTerm):
         reuse = self._linearised
         if reuse is None or pose.requires_grad or not np.array_equal(reuse.pose, host):
             reuse = Linearised(host, None, None, None)
-        moved = None  # reference camera -> current camera, (rotation, translation), when needed
-
-        def motion() -> tuple[torch.Tensor, torch.Tensor]:
-            nonlocal moved
-            if moved is None:
-                relative = invert_pose(pose) @ self._ref_pose
-                moved = relative[:3, :3], relative[:3, 3]
-            return moved
-
+        relative = invert_pose(pose) @ self._ref_pose  # reference camera -> current camera
+        rotation, translation = relative[:3, :3], relative[:3, 3]
         out: dict[str, torch.Tensor] = {}
         if self._kp is not None:
             points, target, sigma = self._kp
             if reuse.keypoints is not None:
                 u, v, z = reuse.keypoints
             else:
-                u, v, z = project_xyz(self._frame.camera, *transform_points(*motion(), points))
+                u, v, z = project_xyz(self._frame.camera, *transform_points(rotation, translation, points))
             if "kp" in self.enabled:
                 # In units of each keypoint's localisation sigma, so coarse pyramid levels count less.
                 distance = torch.sqrt((u - target[:, 0]) ** 2 + (v - target[:, 1]) ** 2 + 1e-12) / sigma
@@ -363,7 +356,7 @@ class WarpingTerm(TrackingTerm):
         if self._patches:
             rgb_terms, depth_terms = [], []
             for patch in self._patches:
-                warped = reuse.warped if patch is reuse.patch else self._project_patch(patch, *motion())
+                warped = reuse.warped if patch is reuse.patch else self._project_patch(patch, rotation, translation)
                 rgb_loss, depth_loss = self._patch_losses(patch, warped)
                 rgb_terms.append(rgb_loss)
                 depth_terms.append(depth_loss)
