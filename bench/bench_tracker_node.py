@@ -97,8 +97,10 @@ def thread_times(pid: int) -> dict[str, tuple[int, int]]:
 def thread_report(before: dict[str, tuple[int, int]], after: dict[str, tuple[int, int]], frames: int) -> str:
     """Per thread name, ms on a CPU and ms waiting for one per input frame, the busiest first
     (threads that started meanwhile count from zero, those that ended are left out)."""
-    spent = {name: (on - before.get(name, (0, 0))[0], wait - before.get(name, (0, 0))[1])
-             for name, (on, wait) in after.items()}
+    spent = {}
+    for name, (on, wait) in after.items():
+        on_before, wait_before = before.get(name, (0, 0))
+        spent[name] = (on - on_before, wait - wait_before)
     busiest = sorted(spent.items(), key=lambda item: -item[1][0])[:5]
     return ", ".join(f"{name} {on / 1e6 / frames:.1f} (+{wait / 1e6 / frames:.1f} waiting)"
                      for name, (on, wait) in busiest)
