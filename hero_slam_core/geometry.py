@@ -318,14 +318,42 @@ def backproject(camera: PinholeCamera, u: torch.Tensor, v: torch.Tensor, depth: 
     return pixel_directions(camera, u, v) * depth[..., None]
 
 
-def project_xyz(
-    camera: PinholeCamera, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Camera-frame points given by their coordinates -> pixel u, v and depth z (z clamped
-    away from 0 for the division): ``project_xyz(camera, *points)`` of channel-first points
-    (3, ...), whose coordinates are contiguous arrays."""
-    safe_z = z.masked_fill(z.abs() < 1e-6, 1e-6)
-    return camera.fx * x / safe_z + camera.cx, camera.fy * y / safe_z + camera.cy, z
+class PinholeProjection:
+    """A camera's projection as tensors on the compute device, for the warping residuals.
+
+    On a CPU those are a few thousand points, where each tensor operation's fixed cost sets the
+    time, and an operand that is a Python number costs one more operation (torch copies it into
+    a tensor first). So channel-first points (3, ...) are brought to normalised coordinates
+    once, and pixels, ``grid_sample`` coordinates and image Jacobians are each one fused
+    operation from there, with the intrinsics as tensors.
+    """
+
+    def __init__(self, camera: PinholeCamera, device: torch.device):
+        self.camera, self.device = camera, device
+        focal = torch.tensor([camera.fx, camera.fy], dtype=torch.float32, device=device)
+        centre = torch.tensor([camera.cx, camera.cy], dtype=torch.float32, device=device)
+        span = torch.tensor([camera.width - 1, camera.height - 1], dtype=torch.float32, device=device)
+        self.fx, self.fy = focal[0], focal[1]  # 0-dim: the image Jacobian's factors
+        self._focal, self._centre = focal[:, None], centre[:, None]  # (2, 1): against (2, M) points
+        # grid_sample's normalised coordinates (align_corners: -1 and 1 at the border pixels'
+        # centres) straight from normalised image coordinates, x last.
+        self._grid_scale, self._grid_offset = 2 * focal / span, 2 * centre / span - 1
+
+    @staticmethod
+    def normalise(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised image coordinates (2, ...) = (x / z, y / z) of channel-first points (3, ...),
+        and 1 / z (...), z held above 1e-6 (a point behind the camera lands far outside)."""
+        inverse_z = points[2].clamp_min(1e-6).reciprocal()
+        return points[:2] * inverse_z, inverse_z
+
+    def pixels(self, normalised: torch.Tensor) -> torch.Tensor:
+        """Pixel coordinates (2, M): u and v rows, of normalised coordinates (2, M)."""
+        return torch.addcmul(self._centre, self._focal, normalised)
+
+    def grid(self, normalised: torch.Tensor) -> torch.Tensor:
+        """``grid_sample`` coordinates (1, 1, K, 2) of normalised coordinates (2, ...) (K of them):
+        in [-1, 1] inside the image."""
+        return torch.addcmul(self._grid_offset, self._grid_scale, normalised.movedim(0, -1)).reshape(1, 1, -1, 2)
 
 
 def transform_points(rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

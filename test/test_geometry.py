@@ -9,12 +9,12 @@ import torch
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import (
     PinholeCamera,
+    PinholeProjection,
     backproject,
     invert_pose,
     orthonormalise,
     params_from_pose,
     pose_from_params,
-    project_xyz,
     se3_exp,
     se3_log,
     so3_exp,
@@ -96,8 +96,14 @@ def test_project_inverts_backproject():
     v = torch.tensor([0.0, 300.25, 479.0])
     depth = torch.tensor([0.5, 2.0, 4.0])
     points = backproject(cam, u, v, depth)
-    pu, pv, z = project_xyz(cam, *points.unbind(-1))
-    assert torch.allclose(pu, u) and torch.allclose(pv, v) and torch.allclose(z, depth)
+    projection = PinholeProjection(cam, torch.device("cpu"))
+    normalised, inverse_z = projection.normalise(points.T)
+    pu, pv = projection.pixels(normalised)
+    assert torch.allclose(pu, u) and torch.allclose(pv, v) and torch.allclose(1 / inverse_z, depth)
+    # grid_sample's coordinates: -1 and 1 at the corner pixels' centres, x first.
+    grid = projection.grid(normalised)[0, 0]
+    assert torch.allclose(grid[0], torch.tensor([-1.0, -1.0])) and torch.allclose(grid[2], torch.tensor([1.0, 1.0]))
+    assert torch.allclose(grid[1], torch.stack([u[1] / 639 * 2 - 1, v[1] / 479 * 2 - 1]))
     # Optical frame: +x right, +y down.
     assert points[0, 0] < 0 and points[0, 1] < 0
 

@@ -31,8 +31,8 @@ from hero_slam_core.field import SceneField
 from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import (
     PinholeCamera,
+    PinholeProjection,
     pose_from_params,
-    project_xyz,
     se3_exp,
     update_pose,
 )
@@ -211,7 +211,9 @@ def test_patch_stride_spreads_the_samples_and_keeps_the_homography_exact():
     centre, and on planar walls it still matches exactly at the true pose."""
     term, cur = room_patch_term(WarpingConfig(losses=["rgb", "depth"], patch_sizes=[3], patch_stride=3))
     patch = term._patches[0]
-    u, v, _ = project_xyz(cur.camera, *patch["plane_points"])  # reference pixels of the samples
+    projection = PinholeProjection(cur.camera, torch.device("cpu"))
+    plane_points = patch["plane_points"]  # (3, N, P): reference pixels of the samples, below
+    u, v = projection.pixels(projection.normalise(plane_points.reshape(3, -1))[0]).reshape(2, *plane_points.shape[1:])
     offsets = torch.stack([u - u[:, 4:5], v - v[:, 4:5]], dim=-1)  # sample 4 is the centre
     expected = torch.tensor([[du, dv] for dv in (-3.0, 0.0, 3.0) for du in (-3.0, 0.0, 3.0)])
     assert torch.allclose(offsets, expected.expand_as(offsets), atol=1e-3)

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..geometry import se3_exp, to_host, to_tensor
+from ..geometry import PinholeProjection, se3_exp, to_host, to_tensor
 
 
 @dataclass
@@ -76,20 +76,22 @@ class Linearisation:
 
 
 def image_jacobian(
-    fx: float, fy: float, points: torch.Tensor, slope_u: torch.Tensor, slope_v: torch.Tensor
+    projection: PinholeProjection, normalised: torch.Tensor, inverse_z: torch.Tensor,
+    slope_u: torch.Tensor, slope_v: torch.Tensor,
 ) -> torch.Tensor:
     """d I(pi(X)) / d xi (6, ...) of an image with slopes ``slope_u``, ``slope_v`` at the
-    projections of current-camera points, channel first (3, ...), under ``T exp(xi)``, in closed form (the chain
-    through the 3x6 point Jacobian, multiplied out: a few elementwise products instead of
-    batched small matrix products). Slopes (1, 0) and (0, 1) give d u / d xi and d v / d xi.
-    The slopes broadcast against the points' leading shape: slopes of several images stacked
-    in front, (K, ...), give their K Jacobians (6, K, ...) from one call."""
-    x, y, z = points
-    inv_z = 1 / z.clamp_min(1e-6)
-    xn, yn = x * inv_z, y * inv_z
-    a, b = fx * slope_u, fy * slope_v
-    c = a * xn + b * yn
-    return torch.stack([b + yn * c, -(a + xn * c), a * yn - b * xn, -a * inv_z, -b * inv_z, c * inv_z])
+    projections of current-camera points, given by their normalised coordinates (2, ...) and
+    1 / z (``projection.normalise``), under ``T exp(xi)``, in closed form (the chain through the
+    3x6 point Jacobian, multiplied out: a few elementwise products instead of batched small
+    matrix products). Slopes (1, 0) and (0, 1) give d u / d xi and d v / d xi. The slopes
+    broadcast against the points' shape: slopes of several images stacked in front, (K, ...),
+    give their K Jacobians (6, K, ...) from one call."""
+    xn, yn = normalised
+    a, b = projection.fx * slope_u, projection.fy * slope_v
+    c = torch.addcmul(a * xn, b, yn)
+    negative_inverse_z = -inverse_z
+    return torch.stack([torch.addcmul(b, yn, c), torch.addcmul(a, xn, c).neg_(), a * yn - b * xn,
+                        a * negative_inverse_z, b * negative_inverse_z, c * inverse_z])
 
 
 def depth_jacobian(points: torch.Tensor) -> torch.Tensor:

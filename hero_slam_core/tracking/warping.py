@@ -28,9 +28,9 @@ import torch.nn.functional as F
 from ..config import WarpingConfig
 from ..frames import DeviceFrame
 from ..geometry import (
+    PinholeProjection,
     invert_pose,
     pixel_directions,
-    project_xyz,
     to_host,
     to_tensor,
     transform_points,
@@ -49,15 +49,11 @@ _DEPTH_C1, _DEPTH_C2 = 1e-4, 1e-4
 _PATCH_AXIS = {"plane_points": 1, "measured_points": 1}  # (3, N, P) patch tensors; the others are (N, ...)
 
 
-def pixel_grid(u: torch.Tensor, v: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """``grid_sample``'s normalised coordinates (1, 1, n, 2) of pixel positions (any shape):
-    built once, it serves every set of planes sampled at those positions."""
-    return torch.stack([u * (2 / (width - 1)) - 1, v * (2 / (height - 1)) - 1], dim=-1).reshape(1, 1, -1, 2)
-
-
 def sample_planes(planes: torch.Tensor, grid: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    """Bilinear samples (C, *shape) of (C, H, W) image planes at a :func:`pixel_grid` of
-    ``shape`` positions; channel first, so that each channel is a contiguous tensor."""
+    """Bilinear samples (C, *shape) of (C, H, W) image planes at a
+    :meth:`~hero_slam_core.geometry.PinholeProjection.grid` of ``shape`` positions (built once,
+    it serves every set of planes sampled there); channel first, so that each channel is a
+    contiguous tensor."""
     out = F.grid_sample(planes[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
     return out[0, :, 0].reshape(planes.shape[0], *shape)
 
@@ -67,9 +63,9 @@ class WarpedPatch(NamedTuple):
     Points are channel first (see ``transform_points``)."""
 
     points: torch.Tensor  # (3, N, P) plane points in the current camera
-    u: torch.Tensor  # (N, P) their pixels
-    v: torch.Tensor
-    grid: torch.Tensor  # their pixel_grid, for sampling more planes there
+    normalised: torch.Tensor  # (2, N, P) their normalised image coordinates
+    inverse_z: torch.Tensor  # (N, P) and 1 / z (see PinholeProjection.normalise)
+    grid: torch.Tensor  # their grid_sample coordinates, for sampling more planes there
     seen_depth: torch.Tensor  # (N, P) depth the current frame measures there
     seen_du: torch.Tensor  # (N, P) its derivatives in u and v
     seen_dv: torch.Tensor
@@ -82,7 +78,7 @@ class Linearised(NamedTuple):
     refinement's result, scored next): the keypoints' projection and the refinement patches' warp."""
 
     pose: np.ndarray  # (4, 4) host pose
-    keypoints: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None  # u, v, z of the reprojected keypoints
+    keypoints: tuple[torch.Tensor, torch.Tensor] | None  # pixels (2, M) and z of the reprojected keypoints
     patch: dict[str, torch.Tensor] | None  # the refinement patch set, and its warp
     warped: WarpedPatch | None
 
@@ -150,6 +146,7 @@ class WarpingTerm(TrackingTerm):
         # kept for the reference's frame and keypoint array.
         self._table_source: tuple[DeviceFrame, np.ndarray] | None = None
         self._tables: dict[tuple, tuple[np.ndarray, list[dict[str, torch.Tensor]]]] = {}
+        self._projection: PinholeProjection | None = None  # the current camera's, kept while it is the same
 
     # ----------------------------------------------------------------- prepare
     def prepare(self, frame: DeviceFrame, context: TrackingContext) -> bool:
@@ -161,6 +158,8 @@ class WarpingTerm(TrackingTerm):
             return False
         device = frame.depth.device
         self._frame = frame
+        if self._projection is None or self._projection.camera != frame.camera or self._projection.device != device:
+            self._projection = PinholeProjection(frame.camera, device)
         self._ref_pose = context.reference_pose
         self._ref_host = to_host(self._ref_pose)
         # The current depth image is compared at the depth camera's pose: pose @ depth_motion.
@@ -173,12 +172,13 @@ class WarpingTerm(TrackingTerm):
             inliers = torch.from_numpy(corr.inliers).to(device)
             self._kp = (
                 torch.from_numpy(corr.ref_points).to(device)[inliers].T.contiguous(),  # (3, M)
-                torch.from_numpy(corr.cur_pixels).to(device)[inliers],
+                torch.from_numpy(corr.cur_pixels).to(device)[inliers].T.contiguous(),  # (2, M): u row, v row
                 torch.from_numpy(corr.cur_sigmas).to(device)[inliers],
             )
+            self._kp_row_scale = self._kp[2] * self.cfg.gn_sigma_kp_px
             dense = context.features.dense if context.features is not None else None
             self._dense = dense
-            self._dense_target = dense.sample(self._kp[1]) if dense is not None else None
+            self._dense_target = dense.sample(self._kp[1].T) if dense is not None else None
         self._patches, self._gn_patches = [], []
         if self.enabled & {"rgb", "depth"}:
             verified, cfg = (corr if have_keypoints else None), self.cfg
@@ -342,16 +342,18 @@ class WarpingTerm(TrackingTerm):
         if self._kp is not None:
             points, target, sigma = self._kp
             if reuse.keypoints is not None:
-                u, v, z = reuse.keypoints
+                pixels, z = reuse.keypoints
             else:
-                u, v, z = project_xyz(self._frame.camera, *transform_points(rotation, translation, points))
+                moved = transform_points(rotation, translation, points)
+                pixels, z = self._projection.pixels(self._projection.normalise(moved)[0]), moved[2]
+            u, v = pixels
             if "kp" in self.enabled:
                 # In units of each keypoint's localisation sigma, so coarse pyramid levels count less.
-                distance = torch.sqrt((u - target[:, 0]) ** 2 + (v - target[:, 1]) ** 2 + 1e-12) / sigma
+                distance = torch.sqrt((u - target[0]) ** 2 + (v - target[1]) ** 2 + 1e-12) / sigma
                 huber = F.huber_loss(distance, torch.zeros_like(distance), delta=self.cfg.huber_px, reduction="none")
                 out["kp"] = self.cfg.kp * masked_mean(huber, z > 0)
             if "feat" in self.enabled and self._dense is not None:
-                predicted = self._dense.sample(torch.stack([u, v], dim=-1))
+                predicted = self._dense.sample(pixels.T)
                 out["feat"] = self.cfg.feat * masked_mean((predicted - self._dense_target).abs().mean(-1), z > 0)
         if self._patches:
             rgb_terms, depth_terms = [], []
@@ -377,12 +379,12 @@ class WarpingTerm(TrackingTerm):
         The depth side (what is measured, and the moved points it is compared with) is in the
         depth camera when the depth image was taken apart from the colour image.
         """
-        frame = self._frame
-        h, w = frame.depth.shape
+        frame, projection = self._frame, self._projection
         moved_plane = transform_points(rotation, translation, patch["plane_points"])
-        u, v, z = project_xyz(frame.camera, *moved_plane)  # (N, P)
-        inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (z > 0.05)).all(-1)
-        grid = pixel_grid(u, v, w, h)
+        normalised, inverse_z = projection.normalise(moved_plane)  # (2, N, P), (N, P)
+        grid = projection.grid(normalised)
+        shape = inverse_z.shape
+        inside = ((grid.abs() <= 1).all(-1).reshape(shape) & (moved_plane[2] > 0.05)).all(-1)
         moved_measured = transform_points(rotation, translation, patch["measured_points"])
         depth_grid = grid
         if self._depth_from_colour is not None or self._reference_depth_apart:
@@ -391,21 +393,20 @@ class WarpingTerm(TrackingTerm):
             if self._depth_from_colour is not None:
                 to_depth = self._depth_from_colour
                 moved_measured = transform_points(to_depth[:3, :3], to_depth[:3, 3], moved_measured)
-            depth_u, depth_v, _ = project_xyz(frame.camera, *moved_measured)
-            depth_grid = pixel_grid(depth_u, depth_v, w, h)
+            depth_grid = projection.grid(projection.normalise(moved_measured)[0])
         # Depth, validity (a blend with a missing pixel is no measurement) and depth slopes.
-        seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, depth_grid, u.shape)
+        seen_depth, seen_valid, seen_du, seen_dv = sample_planes(frame.depth_with_gradients, depth_grid, shape)
         if "consistent" not in patch:
             moved_z = moved_measured[2]
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
             patch["consistent"] = (agree & patch["measured_valid"] & (seen_valid > 0.999).all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
-        return WarpedPatch(moved_plane, u, v, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
+        return WarpedPatch(moved_plane, normalised, inverse_z, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
 
     def _patch_losses(self, patch, warped: WarpedPatch) -> tuple[torch.Tensor, torch.Tensor]:
         scale = patch["scale"][:, None]
         # A channel-first view of the (H, W, 3) colour: sampling it costs far less than a copy.
-        colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.u.shape).movedim(0, -1)
+        colour = sample_planes(self._frame.color.permute(2, 0, 1), warped.grid, warped.inverse_z.shape).movedim(0, -1)
         rgb = masked_mean(patch_dissimilarity(patch["colour"], colour, self.cfg.ssim_alpha), warped.visible)
         depth = patch_dissimilarity(
             (warped.moved_measured[2] / scale)[..., None], (warped.seen_depth / scale)[..., None],
@@ -425,32 +426,35 @@ class WarpingTerm(TrackingTerm):
         self._refresh_visibility(host)
         relative = to_tensor(invert_pose(host) @ self._ref_host, pose)  # no gradient needed: on the host
         rotation, translation = relative[:3, :3], relative[:3, 3]
-        camera = self._frame.camera
+        projection = self._projection
         parts, keypoints, warped = [], None, None
         if self._kp is not None and "kp" in self.enabled:
-            points, target, sigma = self._kp
+            points, target, _ = self._kp
             moved = transform_points(rotation, translation, points)
-            u, v, z = keypoints = project_xyz(camera, *moved)
-            scale = sigma * self.cfg.gn_sigma_kp_px
+            normalised, inverse_z = projection.normalise(moved)
+            pixels, z = keypoints = projection.pixels(normalised), moved[2]
+            scale = self._kp_row_scale
             rows = None
             if jacobian:  # d u / d xi and d v / d xi: the image Jacobian of unit slopes (1, 0) and (0, 1)
-                unit = image_jacobian(camera.fx, camera.fy, moved, self._unit_slopes[0], self._unit_slopes[1])
+                unit = image_jacobian(projection, normalised, inverse_z, self._unit_slopes[0], self._unit_slopes[1])
                 rows = (unit / scale).reshape(6, -1)
-            parts.append(Linearisation(
-                torch.cat([(u - target[:, 0]) / scale, (v - target[:, 1]) / scale]), rows, self.cfg.gn_huber,
-                (z > 0).repeat(2),
-            ))
+            # Rows: every keypoint's u residual, then every v residual (as the Jacobian's (6, 2, M)).
+            mask = z > 0
+            parts.append(Linearisation(((pixels - target) / scale).reshape(-1), rows, self.cfg.gn_huber,
+                                       torch.cat([mask, mask])))
         rgb, depth = "rgb" in self.enabled, "depth" in self.enabled
         for patch in self._gn_patches:
             warped = self._project_patch(patch, rotation, translation)
-            visible = warped.visible[:, None].expand(warped.u.shape).reshape(-1)
+            shape = warped.inverse_z.shape
+            visible = warped.visible[:, None].expand(shape).reshape(-1)
             jacobians = None
             if rgb:
-                grey, grey_du, grey_dv = sample_planes(self._frame.intensity_with_gradients, warped.grid, warped.u.shape)
+                grey, grey_du, grey_dv = sample_planes(self._frame.intensity_with_gradients, warped.grid, shape)
             if jacobian:  # one image Jacobian call for the grey-level and the depth slopes
                 slopes = [(grey_du, grey_dv)] if rgb else []
                 slopes += [(warped.seen_du, warped.seen_dv)] if depth else []
-                jacobians = image_jacobian(camera.fx, camera.fy, warped.points, *map(torch.stack, zip(*slopes)))
+                jacobians = image_jacobian(projection, warped.normalised, warped.inverse_z,
+                                           *map(torch.stack, zip(*slopes)))
             if rgb:
                 residual = grey - grey.mean(1, keepdim=True) - patch["intensity_centred"]
                 sigma = self.cfg.gn_sigma_rgb
