@@ -313,7 +313,7 @@ def test_levenberg_marquardt_converges_on_exact_frames():
 
 def test_cost_only_linearisation_has_the_same_residuals_and_ends_the_refinement():
     """Without the Jacobian the rows are the same (so is their cost), and the refinement asks
-    for it everywhere except at its last trial pose, which is judged by its cost alone."""
+    for it everywhere except at trial poses no step leaves from, judged by their cost alone."""
     frame, context, truth = warping_context("tum_case_2")
     term = WarpingTerm(WarpingConfig(losses=["rgb", "depth", "kp"]))
     assert term.prepare(frame, context)
@@ -329,6 +329,11 @@ def test_cost_only_linearisation_has_the_same_residuals_and_ends_the_refinement(
 
     refine_pose(pose, recording, 3)
     assert asked == [True, True, True, False]
+    # A step below the convergence bound ends the refinement where it is accepted: its trial
+    # pose goes without a Jacobian too (a rejected one leaves from the previous pose again).
+    asked.clear()
+    _, accepted = refine_pose(pose, recording, 3, converged=1.0)
+    assert accepted == 1 and asked[0] and len(asked) >= 2 and not any(asked[1:])
 
 
 def test_losses_at_the_refined_pose_reuse_its_last_warp():

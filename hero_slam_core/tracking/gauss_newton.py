@@ -112,8 +112,9 @@ def refine_pose(
     a term may keep what it computed there (exp of a twist is a rotation to rounding; the caller
     re-projects its final pose onto SO(3)). An accepted step below ``converged`` (radians and
     metres: 0.1 mm) ends the refinement: the next would change nothing visible.
-    ``linearise(pose, jacobian=False)`` may leave the Jacobian out: the last step's trial pose
-    is only judged by its cost (a third of a linearisation's work saved).
+    ``linearise(pose, jacobian=False)`` may leave the Jacobian out: a trial pose that no step
+    will leave from (the last one, or one reached by a step below ``converged``) is only judged
+    by its cost (a third of a linearisation's work saved).
     """
     current = linearise(pose)
     if current is None:
@@ -133,12 +134,13 @@ def refine_pose(
             break
         candidate_host = host @ se3_exp(step)
         candidate = to_tensor(candidate_host, pose)
-        trial = linearise(candidate, jacobian=iteration < iterations - 1)
+        small = np.abs(step).max() < converged  # accepted, it ends the refinement
+        trial = linearise(candidate, jacobian=iteration < iterations - 1 and not small)
         trial_cost = trial.cost() if trial is not None else float("inf")
         if trial_cost < cost:
             host, pose, current, cost, damping = candidate_host, candidate, trial, trial_cost, damping / 10
             accepted += 1
-            if np.abs(step).max() < converged:
+            if small:
                 break
         else:
             damping *= 10
