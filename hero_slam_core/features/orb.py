@@ -40,22 +40,36 @@ class NeighbourhoodDescriptors(DescriptorField):
     cells it interpolates between from the image, instead of every cell being computed up
     front (a 640x480 frame's 76 800 cells cost the live tracker's prepare stage about 2 ms);
     ``values`` gives the whole map, for inspection. Cell k's centre is at pixel
-    ``stride*k + (stride-1)/2``, as for :class:`DenseDescriptors`.
+    ``stride*k + (stride-1)/2``, as for :class:`DenseDescriptors`. The constants of a sample are
+    tensors made here: on a CPU a few hundred points cost what its tensor operations' count does.
     """
 
     def __init__(self, small: torch.Tensor, stride: int):
         self.stride = stride
         self.shape = tuple(small.shape)  # (Hd, Wd) cells
+        hd, wd = self.shape
         padded = F.pad(small[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
         self._row_length = padded.shape[1]
         self._flat = padded.reshape(-1)
-        offsets = torch.arange(_NEIGHBOURS)
+        device, row = small.device, self._row_length
+        offsets = torch.arange(_NEIGHBOURS, device=device)
         # A cell's neighbourhood in the flat padded image, from its top-left neighbour's index.
-        self._neighbours = (offsets[:, None] * self._row_length + offsets[None, :]).reshape(-1).to(small.device)
+        self._neighbours = (offsets[:, None] * row + offsets[None, :]).reshape(-1)
+        # The four cells a sample interpolates between, from the top-left one: (x0, y0), (x1, y0),
+        # (x0, y1), (x1, y1), each with its neighbourhood.
+        self._corner_neighbours = torch.tensor([0, 1, row, row + 1], device=device)[:, None] + self._neighbours
+        # Pixel -> cell coordinates, held inside the map as grid_sample's border padding does; the
+        # top-left corner at most one cell before the last (its neighbour's weight is 0 at the last).
+        self._cell_scale = torch.tensor(1.0 / stride, device=device)
+        self._cell_shift = torch.tensor(-(stride - 1) / 2.0 / stride, device=device)
+        self._lowest = torch.zeros(2, device=device)
+        self._highest = torch.tensor([wd - 1.0, hd - 1.0], device=device)
+        self._highest_corner = torch.tensor([max(wd - 2, 0), max(hd - 2, 0)], dtype=torch.float32, device=device)
+        self._flat_strides = torch.tensor([1.0, float(row)], device=device)
 
-    def _cells(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        """Descriptors (..., 9) of the cells at ``rows``, ``cols`` (long tensors, any shape)."""
-        values = self._flat[(rows * self._row_length + cols)[..., None] + self._neighbours]
+    @staticmethod
+    def _normalised(values: torch.Tensor) -> torch.Tensor:
+        """Neighbourhoods (..., 9) less their mean, over their norm (+1e-3: flat ones stay near 0)."""
         values = values - values.mean(-1, keepdim=True)
         return values / (torch.linalg.vector_norm(values, dim=-1, keepdim=True) + 1e-3)
 
@@ -64,24 +78,20 @@ class NeighbourhoodDescriptors(DescriptorField):
         """The whole (9, Hd, Wd) map."""
         hd, wd = self.shape
         device = self._flat.device
-        rows = torch.arange(hd, device=device)[:, None].expand(hd, wd)
-        cols = torch.arange(wd, device=device)[None, :].expand(hd, wd)
-        return self._cells(rows, cols).permute(2, 0, 1)
+        top_left = torch.arange(hd, device=device)[:, None] * self._row_length + torch.arange(wd, device=device)
+        return self._normalised(self._flat[top_left[..., None] + self._neighbours]).permute(2, 0, 1)
 
     def sample(self, xy: torch.Tensor) -> torch.Tensor:
-        hd, wd = self.shape
-        offset = (self.stride - 1) / 2.0
-        # Cell coordinates, held inside the map as grid_sample's border padding does.
-        x = ((xy[:, 0] - offset) / self.stride).clamp(0, wd - 1)
-        y = ((xy[:, 1] - offset) / self.stride).clamp(0, hd - 1)
-        x0 = x.detach().floor().clamp(max=max(wd - 2, 0)).long()
-        y0 = y.detach().floor().clamp(max=max(hd - 2, 0)).long()
-        x1, y1 = (x0 + 1).clamp(max=wd - 1), (y0 + 1).clamp(max=hd - 1)
-        corners = self._cells(torch.stack([y0, y0, y1, y1]), torch.stack([x0, x1, x0, x1]))  # (4, N, 9)
-        wx, wy = (x - x0)[:, None], (y - y0)[:, None]
-        top = corners[0] + wx * (corners[1] - corners[0])
-        bottom = corners[2] + wx * (corners[3] - corners[2])
-        return top + wy * (bottom - top)
+        cell = torch.clamp(torch.addcmul(self._cell_shift, xy, self._cell_scale), self._lowest, self._highest)  # (N, 2)
+        corner = torch.minimum(cell.detach().floor(), self._highest_corner)
+        top_left = (corner * self._flat_strides).sum(-1).long()  # exact: far below 2^24 cells
+        # index_select of the flat indices: a third of what advanced indexing costs here.
+        gathered = self._flat.index_select(0, (top_left[:, None, None] + self._corner_neighbours).reshape(-1))
+        corners = self._normalised(gathered.reshape(-1, 4, _NEIGHBOURS**2))  # (N, 4, 9)
+        fraction = cell - corner  # (N, 2): x, y
+        along = torch.stack([1 - fraction, fraction], dim=-1)  # (N, 2 axes, 2 sides)
+        weights = (along[:, 1, :, None] * along[:, 0, None, :]).reshape(-1, 1, 4)  # y side major, as the corners
+        return torch.bmm(weights, corners)[:, 0]
 
 
 def normalised_patch_descriptors(gray: np.ndarray, stride: int, device: torch.device) -> NeighbourhoodDescriptors:
