@@ -407,6 +407,17 @@ def test_levenberg_marquardt_leaves_an_unconstrained_pose_alone():
     assert accepted == 0 and torch.equal(pose, start)
 
 
+def test_the_cost_is_the_mean_huber_loss_and_the_weights_its_reweighting():
+    """Against torch's Huber loss (quadratic inside the threshold, linear outside) and the
+    IRLS weights huber / max(|r|, huber), on residuals either side of the threshold."""
+    residuals = torch.tensor([0.0, 0.5, -1.9, 2.0, -2.5, 7.0, -40.0])
+    rows = Linearisation(residuals, torch.zeros(6, 7), 2.0)
+    expected = torch.nn.functional.huber_loss(residuals, torch.zeros(7), delta=2.0, reduction="mean")
+    assert rows.cost() == pytest.approx(float(expected), rel=1e-6)
+    assert torch.allclose(rows.weights, torch.tensor([1.0, 1.0, 1.0, 1.0, 0.8, 2 / 7, 0.05]))
+    assert torch.equal(rows.residuals, torch.tensor([0.0, 0.5, -1.9, 2.0, -2.5, 7.0, -40.0]))  # left as they were
+
+
 def test_masked_rows_take_no_part_in_the_cost_or_the_weights():
     """Rows of patches out of view stay in place, masked: the cost is the mean over the
     counted rows, their weights are zero, and with no row counted a step is never accepted."""

@@ -41,8 +41,7 @@ class Linearisation:
     @property
     def weights(self) -> torch.Tensor:
         """Iteratively reweighted least squares weights of the Huber cost (0 on masked rows)."""
-        magnitude = self.residuals.abs()
-        weights = self.huber / magnitude.clamp_min(self.huber)  # 1 inside the threshold
+        weights = self.residuals.abs().clamp_min_(self.huber).reciprocal_().mul_(self.huber)  # 1 inside the threshold
         return weights if self.mask is None else weights * self.mask
 
     @property
@@ -52,13 +51,14 @@ class Linearisation:
 
     def cost(self) -> float:
         """Mean Huber cost per counted row (a mean, since a step may move rows in or out of
-        view); infinite when no row counts."""
-        magnitude = self.residuals.abs()
-        rho = torch.where(magnitude <= self.huber, 0.5 * magnitude**2, self.huber * (magnitude - 0.5 * self.huber))
+        view); infinite when no row counts. Huber's rho as (r^2 - max(|r| - huber, 0)^2) / 2:
+        both branches in half the tensor operations."""
         count = self.rows
         if not count:
             return float("inf")
-        return float((rho if self.mask is None else rho * self.mask).sum()) / count
+        excess = (self.residuals.abs() - self.huber).clamp_min_(0)
+        twice_rho = torch.addcmul(self.residuals * self.residuals, excess, excess, value=-1)
+        return float((twice_rho if self.mask is None else twice_rho * self.mask).sum()) / (2 * count)
 
     @staticmethod
     def concatenate(parts: list[Linearisation | None]) -> Linearisation | None:
