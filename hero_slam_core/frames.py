@@ -26,12 +26,16 @@ class DeviceFrame:
     known_valid_fraction: float | None = None  # when the caller has counted already
     depth_offset: float = 0.0  # seconds from the colour image to the depth image (Frame's)
     grey_blur_px: float = 0.0  # Gaussian sigma on the grey level of intensity_with_gradients
+    # The colour's luminance (H, W) on the host where the caller worked it out (its keypoint
+    # detector's input too): intensity_with_gradients starts from it instead of converting again.
+    host_grey: np.ndarray | None = field(default=None, repr=False)
     _intensity: torch.Tensor | None = field(default=None, init=False, repr=False)
     _depth_samples: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     @classmethod
     def from_frame(
         cls, frame: Frame, device: torch.device, valid_fraction: float | None = None, grey_blur_px: float = 0.0,
+        grey: np.ndarray | None = None,
     ) -> DeviceFrame:
         return cls(
             index=frame.index,
@@ -42,6 +46,7 @@ class DeviceFrame:
             known_valid_fraction=valid_fraction,
             depth_offset=frame.depth_offset,
             grey_blur_px=grey_blur_px,
+            host_grey=grey,
         )
 
     @property
@@ -56,9 +61,14 @@ class DeviceFrame:
         """
         if self._intensity is None:
             planes = np.empty((3, *self.color.shape[:2]), np.float32)
-            cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY, dst=planes[0])
+            if self.host_grey is None:
+                cv2.cvtColor(self.color.cpu().numpy(), cv2.COLOR_RGB2GRAY, dst=planes[0])
+            grey = planes[0] if self.host_grey is None else self.host_grey
             if self.grey_blur_px > 0:
-                cv2.GaussianBlur(planes[0], (0, 0), self.grey_blur_px, dst=planes[0], borderType=cv2.BORDER_REPLICATE)
+                cv2.GaussianBlur(grey, (0, 0), self.grey_blur_px, dst=planes[0], borderType=cv2.BORDER_REPLICATE)
+            elif self.host_grey is not None:
+                planes[0] = self.host_grey
+            self.host_grey = None  # used: planes recomputed after release_lookups convert again
             for plane, kernel in ((planes[1], _CENTRAL_DIFFERENCE), (planes[2], _CENTRAL_DIFFERENCE.T)):
                 cv2.filter2D(planes[0], -1, kernel, dst=plane, borderType=cv2.BORDER_REPLICATE)
             self._intensity = torch.from_numpy(planes).to(self.color.device)

@@ -24,7 +24,7 @@ from .config import SlamConfig, uses_field
 from .datasets.base import Frame
 from .errors import ConfigError
 from .features import make_front_end, make_retry_front_end
-from .features.base import FrameFeatures
+from .features.base import FrameFeatures, luminance
 from .field import SceneField
 from .frames import DeviceFrame
 from .geometry import PinholeCamera
@@ -257,15 +257,17 @@ class Slam:
         if valid < _MIN_VALID_DEPTH or not finite:
             reason = "non-finite depth values" if not finite else f"only {valid:.1%} valid depth"
             return PreparedFrame(frame, None, None, skip_reason=reason)
+        # The luminance once, for the keypoint detector and the photometric residuals' planes.
+        grey = luminance(frame.color) if self.association is not None else None
         device_frame = DeviceFrame.from_frame(
-            frame, self.device, valid_fraction=valid, grey_blur_px=self.cfg.warping.grey_blur_px
+            frame, self.device, valid_fraction=valid, grey_blur_px=self.cfg.warping.grey_blur_px, grey=grey
         )
         features, matched = None, ()
         if self.association is not None:
             lookups = None
             if {"rgb", "depth"} & set(self.cfg.warping.losses):  # the patch residuals' sampling planes,
                 lookups = in_background(device_frame.compute_lookups)  # on another core meanwhile
-            features = self.association.detect(frame.color)
+            features = self.association.detect(frame.color, grey)
             # Matching here, not in tracking: a live tracker's track stage is its bottleneck.
             matched = tuple((view, self.association.match(view, features)) for view in self._match_targets())
             if lookups is not None:

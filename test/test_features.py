@@ -14,10 +14,15 @@ from realpairs import PAIR_IDS, load_pair
 from scipy.spatial.transform import Rotation
 
 from hero_slam_core.config import FeatureConfig
-from hero_slam_core.datasets.base import read_color
+from hero_slam_core.datasets.base import Frame, read_color
 from hero_slam_core.errors import ConfigError
 from hero_slam_core.features import make_front_end
-from hero_slam_core.features.base import DenseDescriptors, FrameFeatures, to_gray_uint8
+from hero_slam_core.features.base import (
+    DenseDescriptors,
+    FrameFeatures,
+    luminance,
+    to_gray_uint8,
+)
 from hero_slam_core.features.orb import (
     OrbFrontEnd,
     mutual_ratio_matches,
@@ -29,6 +34,7 @@ from hero_slam_core.features.verification import (
     reprojection_errors,
     verify_matches,
 )
+from hero_slam_core.frames import DeviceFrame
 from hero_slam_core.geometry import PinholeCamera
 
 FR3 = PinholeCamera(535.4, 539.2, 320.1, 247.6, 640, 480)  # tum_fr3_photos intrinsics (undistorted)
@@ -114,6 +120,29 @@ def test_to_gray_uint8_uses_itu601_weights_and_clips():
     assert gray.dtype == np.uint8 and gray.shape == (1, 6)
     # 0.299*255=76.2, 0.587*255=149.7, 0.114*255=29.1, (0.0598+0.2348+0.0684)*255=92.6
     assert gray.tolist() == [[76, 150, 29, 128, 255, 93]]
+
+
+def test_a_luminance_worked_out_once_serves_the_detector_and_the_grey_planes():
+    """Slam.prepare converts a frame's colour to grey once: ORB's input rounded from it and the
+    photometric residuals' planes built from it (with and without the blur) equal what each
+    gives converting the colour itself."""
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3)).astype(np.uint8), (0, 0), 2.0)
+    color = (texture.astype(np.float32) * 4 % 256 / 255).astype(np.float32)  # 8-bit levels, as a camera's
+    frame = Frame(0, 0.0, color, np.ones((120, 160), np.float32), PinholeCamera(100.0, 100.0, 80.0, 60.0, 160, 120))
+    grey = luminance(frame.color)
+    assert np.array_equal(to_gray_uint8(frame.color, grey), to_gray_uint8(frame.color))
+    orb = OrbFrontEnd(max_keypoints=300)
+    shared, own = orb.detect(frame.color, grey), orb.detect(frame.color)
+    assert np.array_equal(shared.keypoints, own.keypoints) and np.array_equal(shared.descriptors, own.descriptors)
+    for blur in (0.0, 0.7):
+        given = DeviceFrame.from_frame(frame, torch.device("cpu"), grey_blur_px=blur, grey=grey)
+        converted = DeviceFrame.from_frame(frame, torch.device("cpu"), grey_blur_px=blur)
+        assert torch.equal(given.intensity_with_gradients, converted.intensity_with_gradients), blur
+        assert given.host_grey is None  # used once; recomputed planes convert the colour again
+        given.release_lookups()
+        assert torch.equal(given.intensity_with_gradients, converted.intensity_with_gradients), blur
+    assert float(grey.std()) > 0.05  # a real image, not a flat one
 
 
 # ------------------------------------------------------------------------ mutual + ratio

@@ -75,15 +75,24 @@ class FrontEnd(abc.ABC):
     name: str = "front-end"
 
     @abc.abstractmethod
-    def detect(self, color: np.ndarray) -> FrameFeatures:
-        """Features of an RGB image, float32 (H, W, 3) in [0, 1]."""
+    def detect(self, color: np.ndarray, grey: np.ndarray | None = None) -> FrameFeatures:
+        """Features of an RGB image, float32 (H, W, 3) in [0, 1]; ``grey``: its :func:`luminance`
+        where the caller has worked it out already."""
 
     @abc.abstractmethod
     def match(self, first: FrameFeatures, second: FrameFeatures) -> np.ndarray:
         """Index pairs (M, 2) int64: row (a, b) matches ``first`` keypoint a to ``second`` keypoint b."""
 
 
-def to_gray_uint8(color: np.ndarray) -> np.ndarray:
-    """ITU-R 601 luminance as uint8 (rounded, saturated), the input OpenCV detectors expect."""
-    gray = cv2.cvtColor(np.ascontiguousarray(color, dtype=np.float32), cv2.COLOR_RGB2GRAY)
-    return np.clip(gray * 255.0 + 0.5, 0, 255).astype(np.uint8)
+def luminance(color: np.ndarray) -> np.ndarray:
+    """ITU-R 601 luminance (H, W) float32 of an RGB image in [0, 1]: the grey level of the
+    keypoint detectors and of the photometric residuals (``DeviceFrame``), worked out once a frame."""
+    return cv2.cvtColor(np.ascontiguousarray(color, dtype=np.float32), cv2.COLOR_RGB2GRAY)
+
+
+def to_gray_uint8(color: np.ndarray, grey: np.ndarray | None = None) -> np.ndarray:
+    """ITU-R 601 luminance as uint8 (rounded half up, saturated), the input OpenCV detectors
+    expect; from ``grey``, the colour's :func:`luminance`, where the caller has it."""
+    level = (luminance(color) if grey is None else grey) * np.float32(255.0)
+    level += np.float32(0.5)
+    return np.clip(level, 0, 255, out=level).astype(np.uint8)

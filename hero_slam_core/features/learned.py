@@ -104,11 +104,11 @@ class SuperPointLightGlue(FrontEnd):
         self.superpoint.eval().to(self.device)
         self.lightglue.eval().to(self.device)
 
-    def detect(self, color: np.ndarray) -> FrameFeatures:
+    def detect(self, color: np.ndarray, grey: np.ndarray | None = None) -> FrameFeatures:
         if color.ndim != 3 or color.shape[2] != 3:
             raise ValueError(f"expected an (H, W, 3) RGB image, got shape {color.shape}")
         # Quantised luminance, as the published SuperPoint saw its grayscale training images.
-        gray = torch.from_numpy(to_gray_uint8(color)).to(self.device, torch.float32) / 255.0
+        gray = torch.from_numpy(to_gray_uint8(color, grey)).to(self.device, torch.float32) / 255.0
         with torch.inference_mode():
             found = self.superpoint(gray[None, None])
         height, width = gray.shape

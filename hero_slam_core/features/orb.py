@@ -131,8 +131,8 @@ class OrbFrontEnd(FrontEnd):
         self.dense_stride = dense_stride
         self.device = torch.device(device)
 
-    def detect(self, color: np.ndarray) -> FrameFeatures:
-        gray = to_gray_uint8(color)
+    def detect(self, color: np.ndarray, grey: np.ndarray | None = None) -> FrameFeatures:
+        gray = to_gray_uint8(color, grey)
         # The dense descriptors need only the grey image: a second core computes them meanwhile.
         dense = in_background(normalised_patch_descriptors, gray, self.dense_stride, self.device)
         keypoints, descriptors = self.orb.detectAndCompute(gray, None)

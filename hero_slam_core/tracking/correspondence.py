@@ -71,8 +71,8 @@ class FeatureAssociation:
         self.retry_front_end = retry_front_end
         self.seed = seed
 
-    def detect(self, color: np.ndarray) -> FrameFeatures:
-        return self.front_end.detect(color)
+    def detect(self, color: np.ndarray, grey: np.ndarray | None = None) -> FrameFeatures:
+        return self.front_end.detect(color, grey)
 
     def associate_densely(self, view: PosedView, color: np.ndarray) -> tuple[Association, FrameFeatures] | None:
         """Detect afresh with the denser detector in both the view and ``color`` (the current
