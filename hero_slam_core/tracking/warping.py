@@ -160,6 +160,7 @@ class WarpingTerm(TrackingTerm):
         self._frame = frame
         if self._projection is None or self._projection.camera != frame.camera or self._projection.device != device:
             self._projection = PinholeProjection(frame.camera, device)
+            self._unit_slopes = torch.eye(2, device=device)[:, :, None]  # (2, 2, 1): (1, 0) and (0, 1) as columns
         self._ref_pose = context.reference_pose
         self._ref_host = to_host(self._ref_pose)
         # The current depth image is compared at the depth camera's pose: pose @ depth_motion.
@@ -167,13 +168,12 @@ class WarpingTerm(TrackingTerm):
         self._reference_depth_apart = context.reference_depth_motion is not None
         have_keypoints = corr is not None and corr.verified and corr.n_inliers >= _MIN_KEYPOINTS
         self._kp = None
-        self._unit_slopes = torch.eye(2, device=device)[:, :, None]  # (2, 2, 1): (1, 0) and (0, 1) as columns
         if have_keypoints and self.enabled & {"kp", "feat"}:
-            inliers = torch.from_numpy(corr.inliers).to(device)
+            inliers = corr.inliers  # picked on the host: a boolean index of a tensor costs far more
             self._kp = (
-                torch.from_numpy(corr.ref_points).to(device)[inliers].T.contiguous(),  # (3, M)
-                torch.from_numpy(corr.cur_pixels).to(device)[inliers].T.contiguous(),  # (2, M): u row, v row
-                torch.from_numpy(corr.cur_sigmas).to(device)[inliers],
+                torch.from_numpy(np.ascontiguousarray(corr.ref_points[inliers].T)).to(device),  # (3, M)
+                torch.from_numpy(np.ascontiguousarray(corr.cur_pixels[inliers].T)).to(device),  # (2, M): u row, v row
+                torch.from_numpy(corr.cur_sigmas[inliers]).to(device),
             )
             self._kp_row_scale = self._kp[2] * self.cfg.gn_sigma_kp_px
             dense = context.features.dense if context.features is not None else None
