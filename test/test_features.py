@@ -341,6 +341,19 @@ def pair_results(orb):
 
 
 @pytest.mark.parametrize("pair_id", PAIR_IDS)
+def test_matches_from_some_keypoints_are_the_full_matching_s_from_them(orb, pair_results, pair_id):
+    """Matching from a subset of the reference's keypoints (tracking: those with depth) gives
+    exactly the full matching's pairs that start there: the mutual check still searches back
+    over all of them, so a left-out keypoint still takes its nearest current keypoint away."""
+    ref, _, a, b, matches, _ = pair_results(pair_id)
+    rows = np.flatnonzero(keypoint_depths(a.keypoints, ref.depth) > 0)
+    assert 0.3 * len(a) < len(rows) < len(a)  # real depth leaves some keypoints out
+    subset = orb.match(a, b, rows)
+    assert len(subset) > 20 and np.array_equal(subset, matches[np.isin(matches[:, 0], rows)])
+    assert orb.match(a, b, rows[:0]).shape == (0, 2)
+
+
+@pytest.mark.parametrize("pair_id", PAIR_IDS)
 def test_orb_matches_real_pairs_one_to_one(pair_results, pair_id):
     _, _, a, b, matches, corr = pair_results(pair_id)
     assert len(matches) > 400  # measured 641-689 of 1000 keypoints

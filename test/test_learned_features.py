@@ -204,6 +204,8 @@ def test_detected_features_match_into_valid_mutual_pairs(weights):
     assert len(matches) > 0  # random weights give few mutual pairs, but always one
     assert np.all((matches >= 0) & (matches < [len(first), len(second)]))
     assert len(np.unique(matches[:, 0])) == len(matches) and len(np.unique(matches[:, 1])) == len(matches)
+    rows = np.unique(matches[:, 0])[::2]  # matches may start from these first keypoints only
+    assert np.array_equal(matcher.match(first, second, rows), matches[np.isin(matches[:, 0], rows)])
 
 
 def test_matching_finds_the_true_pairs_and_only_those(weights, quiet_glue):

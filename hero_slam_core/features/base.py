@@ -80,8 +80,13 @@ class FrontEnd(abc.ABC):
         where the caller has worked it out already."""
 
     @abc.abstractmethod
-    def match(self, first: FrameFeatures, second: FrameFeatures) -> np.ndarray:
-        """Index pairs (M, 2) int64: row (a, b) matches ``first`` keypoint a to ``second`` keypoint b."""
+    def match(self, first: FrameFeatures, second: FrameFeatures, first_rows: np.ndarray | None = None) -> np.ndarray:
+        """Index pairs (M, 2) int64: row (a, b) matches ``first`` keypoint a to ``second`` keypoint b.
+
+        ``first_rows`` (ascending indices; None: all): the keypoints of ``first`` a match may
+        start from. A reference's keypoints without depth cannot be verified: leaving them out
+        gives the matches the others would have got (they still take part as competitors where
+        the method compares candidates), without their share of the search."""
 
 
 def luminance(color: np.ndarray) -> np.ndarray:

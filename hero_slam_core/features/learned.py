@@ -121,7 +121,7 @@ class SuperPointLightGlue(FrontEnd):
             dense=DenseDescriptors(values=found.dense.values.clone(), stride=found.dense.stride),
         )
 
-    def match(self, first: FrameFeatures, second: FrameFeatures) -> np.ndarray:
+    def match(self, first: FrameFeatures, second: FrameFeatures, first_rows: np.ndarray | None = None) -> np.ndarray:
         def inputs(frame: FrameFeatures) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
             keypoints = torch.as_tensor(frame.keypoints, dtype=torch.float32, device=self.device)
             descriptors = torch.as_tensor(frame.descriptors, dtype=torch.float32, device=self.device)
@@ -129,4 +129,6 @@ class SuperPointLightGlue(FrontEnd):
 
         with torch.inference_mode():
             matches, _ = self.lightglue(*inputs(first), *inputs(second))
-        return matches.cpu().numpy().astype(np.int64)
+        matches = matches.cpu().numpy().astype(np.int64)
+        # LightGlue's attention sees every keypoint of both: the others' matches are dropped after.
+        return matches if first_rows is None else matches[np.isin(matches[:, 0], first_rows)]

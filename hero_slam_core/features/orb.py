@@ -17,14 +17,16 @@ from ..parallel import in_background
 from .base import DescriptorField, FrameFeatures, FrontEnd, to_gray_uint8
 
 
-def mutual_ratio_matches(distances: np.ndarray, nearest: np.ndarray, backward: np.ndarray, ratio: float) -> np.ndarray:
+def mutual_ratio_matches(distances: np.ndarray, nearest: np.ndarray, backward: np.ndarray, ratio: float,
+                         query: np.ndarray | None = None) -> np.ndarray:
     """(M, 2) index pairs a -> b that pass Lowe's ratio test and are mutual.
 
-    ``distances`` and ``nearest`` (Na, 2) hold each a's two nearest b's, best first;
-    ``backward`` (Nb,) each b's nearest a. A pair is kept when its best distance is at most
-    ``ratio`` times the second best and b's nearest a is a again.
+    ``distances`` and ``nearest`` (Na, 2) hold each a's two nearest b's, best first, for the a's
+    ``query`` (their indices; None: 0 .. Na-1); ``backward`` (Nb,) each b's nearest a. A pair is
+    kept when its best distance is at most ``ratio`` times the second best and b's nearest a is
+    a again.
     """
-    query = np.arange(len(nearest))
+    query = np.arange(len(nearest)) if query is None else query
     best = nearest[:, 0].astype(np.int64)
     keep = (distances[:, 0] <= ratio * distances[:, 1]) & (backward[best] == query)
     return np.stack([query[keep], best[keep]], axis=1).astype(np.int64).reshape(-1, 2)
@@ -148,11 +150,13 @@ class OrbFrontEnd(FrontEnd):
             sigmas=np.array([self.scale_factor**k.octave for k in keypoints], dtype=np.float32),
         )
 
-    def match(self, first: FrameFeatures, second: FrameFeatures) -> np.ndarray:
-        if len(first) < 2 or len(second) < 2:
+    def match(self, first: FrameFeatures, second: FrameFeatures, first_rows: np.ndarray | None = None) -> np.ndarray:
+        queries = first.descriptors if first_rows is None else first.descriptors[first_rows]
+        if len(first) < 2 or len(second) < 2 or not len(queries):
             return np.zeros((0, 2), dtype=np.int64)
-        # Brute-force Hamming nearest neighbours as arrays (no per-match Python objects).
-        distances, nearest = cv2.batchDistance(first.descriptors, second.descriptors, cv2.CV_32S,
+        # Brute-force Hamming nearest neighbours as arrays (no per-match Python objects), from
+        # the a's that may match; the backward search below runs against all of first's.
+        distances, nearest = cv2.batchDistance(queries, second.descriptors, cv2.CV_32S,
                                                normType=cv2.NORM_HAMMING, K=2)
         # Only a b that is some a's nearest and passes the ratio test can be in a mutual pair:
         # the backward search runs from those alone (often under half of them).
@@ -162,4 +166,4 @@ class OrbFrontEnd(FrontEnd):
             _, nearest_back = cv2.batchDistance(second.descriptors[passing], first.descriptors, cv2.CV_32S,
                                                 normType=cv2.NORM_HAMMING, K=1)
             backward[passing] = nearest_back[:, 0]
-        return mutual_ratio_matches(distances, nearest, backward, self.ratio)
+        return mutual_ratio_matches(distances, nearest, backward, self.ratio, first_rows)

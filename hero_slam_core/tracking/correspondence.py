@@ -44,6 +44,11 @@ class PosedView:
         return keypoint_depths(self.features.keypoints, self.depth)
 
     @cached_property
+    def usable_keypoints(self) -> np.ndarray:
+        """Indices of its keypoints with a usable depth: the only ones a match can be verified from."""
+        return np.flatnonzero(self.keypoint_depths > 0)
+
+    @cached_property
     def depth_motion(self) -> torch.Tensor | None:
         """T_colour^-1 T_depth at the arrival velocity, worked out when the view is first used as
         a reference (most tracked frames never are)."""
@@ -91,7 +96,8 @@ class FeatureAssociation:
         return self.verify(view, features, self.match(view, features, front_end), min_inliers)
 
     def match(self, view: PosedView, features: FrameFeatures, front_end: FrontEnd | None = None) -> np.ndarray:
-        return (front_end or self.front_end).match(view.features, features)
+        """Matches from the view's keypoints that have depth (verification lifts those alone)."""
+        return (front_end or self.front_end).match(view.features, features, view.usable_keypoints)
 
     def verify(self, view: PosedView, features: FrameFeatures, matches: np.ndarray, min_inliers: int | None = None
                ) -> Association:
