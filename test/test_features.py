@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from hero_slam_core.config import FeatureConfig
 from hero_slam_core.datasets.base import Frame, read_color
 from hero_slam_core.errors import ConfigError
-from hero_slam_core.features import make_front_end
+from hero_slam_core.features import make_front_end, verification
 from hero_slam_core.features.base import (
     DenseDescriptors,
     FrameFeatures,
@@ -541,6 +541,21 @@ def test_inlier_spread_tells_a_crowded_cluster_from_a_covered_image():
     mixed.inliers[len(cluster):] = False  # the grid points are outliers
     assert mixed.inlier_spread == pytest.approx(400 / 12, rel=0.02)
     assert _correspondences_at(cluster[:2]).inlier_spread == 0.0
+
+
+@pytest.mark.parametrize("pair_id", PAIR_IDS)
+def test_verification_s_few_refinement_steps_give_opencv_s_default_pose(monkeypatch, pair_results, pair_id):
+    """The refinement rounds stop after a few Levenberg-Marquardt steps: on the real pairs the
+    pose and inliers are bit for bit those of OpenCV's default (20 steps); one step is not enough."""
+    ref, _, a, b, matches, corr = pair_results(pair_id)
+    depths = keypoint_depths(a.keypoints, ref.depth)
+    default = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, float(np.finfo(np.float32).eps))
+    monkeypatch.setattr(verification, "_REFINEMENT_CRITERIA", default)
+    reference = verify_matches(a, b, matches, depths, ref.camera)
+    assert corr.verified and np.array_equal(corr.relative, reference.relative)
+    assert np.array_equal(corr.inliers, reference.inliers)
+    monkeypatch.setattr(verification, "_REFINEMENT_CRITERIA", (default[0], 1, default[2]))
+    assert not np.array_equal(verify_matches(a, b, matches, depths, ref.camera).relative, reference.relative)
 
 
 def test_verify_with_no_matches():

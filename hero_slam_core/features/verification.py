@@ -22,6 +22,11 @@ _MIN_POINTS = 6  # below this PnP + RANSAC has no redundancy to verify anything
 # of 24 refined to 42 inliers), as relocalisation in feature-based SLAM commonly does.
 _MIN_CONSENSUS = 10
 _REFINEMENT_ROUNDS = 2
+# Levenberg-Marquardt steps per refinement round. OpenCV's default (20, to a change of
+# FLT_EPSILON) goes on after convergence: on 885 rounds of the dev sequences (fr1xyz, fast, fast
+# every 10th frame) 3 steps gave bit for bit its pose, 2 a few within 3e-5; 5 costs 0.31 ms a
+# round against its 0.43.
+_REFINEMENT_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 5, float(np.finfo(np.float32).eps))
 
 
 @dataclass
@@ -136,7 +141,8 @@ def verify_matches(
     mask[inliers[:, 0]] = True
     for _ in range(_REFINEMENT_ROUNDS):
         rvec, tvec = cv2.solvePnPRefineLM(
-            points[mask].astype(np.float64), cur_px[mask].astype(np.float64), k, None, rvec, tvec
+            points[mask].astype(np.float64), cur_px[mask].astype(np.float64), k, None, rvec, tvec,
+            criteria=_REFINEMENT_CRITERIA,
         )
         relative = _transform(rvec, tvec)
         mask = reprojection_errors(relative, points, cur_px, camera) < tolerance
