@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import (
@@ -15,6 +16,7 @@ from hero_slam_core.geometry import (
     orthonormalise,
     params_from_pose,
     pose_from_params,
+    rotation_to_quaternion,
     se3_exp,
     se3_log,
     so3_exp,
@@ -167,9 +169,30 @@ def test_the_pose_algebra_on_host_arrays_matches_torch():
     assert isinstance(single, np.ndarray) and single.shape == (4, 4)
     for twist, batched in zip(xi.numpy(), host):  # large angles and ones under the Taylor threshold
         np.testing.assert_allclose(se3_exp(twist), batched, rtol=0, atol=1e-15)
+    logs = se3_log(host)  # batched; one pose at a time takes Python floats (same formulas)
+    for pose, batched in zip(host, logs):
+        single = se3_log(pose)
+        assert single.shape == (6,)
+        np.testing.assert_allclose(single, batched, rtol=0, atol=1e-14)
     drifted = poses.clone()
     drifted[:, :3, :3] = drifted[:, :3, :3] * 1.01 + 0.005
     np.testing.assert_allclose(orthonormalise(drifted.numpy()), orthonormalise(drifted).numpy(), atol=1e-12)
+
+
+def test_one_rotation_s_quaternion_is_the_batched_one():
+    """A single matrix skips scipy (its per-call cost is most of a published pose's): rotations,
+    ones near each axis flip (every branch of the conversion), and drifted ones (projected
+    onto SO(3) first) give the batched path's quaternion, w >= 0."""
+    rng = np.random.default_rng(5)
+    rotations = Rotation.random(200, random_state=3).as_matrix()
+    flips = np.stack([Rotation.from_rotvec(np.pi * 0.999 * axis).as_matrix() for axis in np.eye(3)])
+    drifted = rotations[:50] + rng.normal(0, 1e-3, (50, 3, 3))
+    matrices = np.concatenate([rotations, flips, drifted, np.eye(3)[None]])
+    batched = rotation_to_quaternion(matrices)
+    for matrix, expected in zip(matrices, batched):
+        single = rotation_to_quaternion(matrix)
+        assert single.shape == (4,) and single[3] >= 0
+        np.testing.assert_allclose(single, expected, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("as_array", [torch.as_tensor, np.asarray])
