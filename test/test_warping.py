@@ -243,6 +243,25 @@ def test_grey_blur_low_passes_the_grey_level_its_slopes_are_taken_from():
     assert np.allclose(planes[2, 1:-1].numpy(), (grey[2:] - grey[:-2]) / 2, atol=1e-6)
 
 
+def test_depth_slopes_are_central_differences_kept_where_all_three_pixels_have_depth():
+    """The depth planes: depth, validity, and its central differences in u and v, zero where
+    the pixel or a neighbour has no depth and on the image border (a sampled slope never blends
+    in a missing measurement)."""
+    rng = np.random.default_rng(2)
+    depth = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
+    depth[rng.random((30, 40)) < 0.15] = 0.0
+    frame = Frame(0, 0.0, np.zeros((30, 40, 3), np.float32), depth, PinholeCamera(40.0, 40.0, 20.0, 15.0, 40, 30))
+    planes = DeviceFrame.from_frame(frame, torch.device("cpu")).depth_with_gradients.numpy()
+    valid = depth > 0
+    du, dv = np.zeros_like(depth), np.zeros_like(depth)
+    du[:, 1:-1] = np.where(valid[:, :-2] & valid[:, 1:-1] & valid[:, 2:], (depth[:, 2:] - depth[:, :-2]) / 2, 0)
+    dv[1:-1] = np.where(valid[:-2] & valid[1:-1] & valid[2:], (depth[2:] - depth[:-2]) / 2, 0)
+    assert np.array_equal(planes[0], depth) and np.array_equal(planes[1], valid.astype(np.float32))
+    np.testing.assert_allclose(planes[2], du, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(planes[3], dv, rtol=0, atol=1e-6)
+    assert np.count_nonzero(planes[2]) > 0.4 * depth.size and np.count_nonzero(planes[3]) > 0.4 * depth.size
+
+
 def test_occluded_patches_are_masked_out():
     """Half the current view hidden behind a near board: with the occlusion test the loss at the
     true pose stays near its clean value; with the test disabled the hidden patches count."""
