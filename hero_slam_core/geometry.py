@@ -34,14 +34,20 @@ def rotation_to_quaternion(rotations: np.ndarray) -> np.ndarray:
     return quats.reshape(*rotations.shape[:-2], 4)
 
 
+def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation nearest a host (3, 3) matrix (SVD; a reflection flips the smallest singular
+    direction), without the batched path's per-call overhead."""
+    u, _, vh = np.linalg.svd(matrix)
+    if np.linalg.det(u @ vh) < 0:
+        u[:, 2] = -u[:, 2]
+    return u @ vh
+
+
 def _quaternion_single(rotation: np.ndarray) -> np.ndarray:
     """:func:`rotation_to_quaternion` of one matrix as scipy does it (the nearest rotation by SVD,
     then Markley's column of the largest of trace and diagonal), without scipy's per-call
     overhead: 127 -> about 25 us for each pose a tracker node publishes."""
-    u, _, vh = np.linalg.svd(rotation)
-    if np.linalg.det(u @ vh) < 0:
-        u[:, 2] = -u[:, 2]  # a reflection: the smallest singular direction flips
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (u @ vh).tolist()
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = _nearest_rotation(rotation).tolist()
     trace = m00 + m11 + m22
     largest = max(trace, m00, m11, m22)
     if largest == m00:
@@ -250,6 +256,10 @@ def orthonormalise(pose: Array) -> Array:
     Composing float32 poses frame after frame (motion-model guesses) lets rounding errors
     compound; an inverse by transpose then amplifies them, so chained poses are re-projected.
     """
+    if isinstance(pose, np.ndarray) and pose.shape == (4, 4):  # the tracker's, each frame
+        single = np.eye(4)
+        single[:3, :3], single[:3, 3] = _nearest_rotation(pose[:3, :3]), pose[:3, 3]
+        return single
     xp = _array_module(pose)
     u, _, vh = xp.linalg.svd(pose[..., :3, :3])
     # A reflection (det -1) becomes the nearest rotation by flipping the last singular vector.

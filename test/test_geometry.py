@@ -177,6 +177,8 @@ def test_the_pose_algebra_on_host_arrays_matches_torch():
     drifted = poses.clone()
     drifted[:, :3, :3] = drifted[:, :3, :3] * 1.01 + 0.005
     np.testing.assert_allclose(orthonormalise(drifted.numpy()), orthonormalise(drifted).numpy(), atol=1e-12)
+    for pose, batched in zip(drifted.numpy(), orthonormalise(drifted.numpy())):  # one pose: no batch overhead
+        assert np.array_equal(orthonormalise(pose), batched)
 
 
 def test_one_rotation_s_quaternion_is_the_batched_one():
