@@ -29,6 +29,10 @@ from hero_slam_core.cli import build_config
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.evaluation import ate
 from hero_slam_core.slam import Slam
+if sys.argv[5] == "serial":  # as the live tracker's stages work: OpenCV and side jobs on this thread
+    from hero_slam_core.parallel import opencv_on_calling_threads, run_inline_on_this_thread
+    opencv_on_calling_threads()
+    run_inline_on_this_thread()
 sequence = open_dataset("tum", Path(sys.argv[2]), interval=1, end=int(sys.argv[3]))
 frames = [sequence[i] for i in range(len(sequence))]
 slam = Slam(build_config("tum", [], None, False, profile=sys.argv[4]), sequence.camera)
@@ -68,6 +72,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--turn", type=int, default=10, help="frames each checkout processes per turn")
     parser.add_argument("--profile", default="feature_metric")
+    parser.add_argument("--serial", action="store_true",
+                        help="each worker on one thread, as a live tracker's stages run (OpenCV on the calling "
+                             "thread, side jobs inline): the work a frame costs there, not the offline wall time")
     args = parser.parse_args()
     for checkout in (args.a, args.b):
         if not (checkout / "hero_slam_core" / "__init__.py").is_file():
@@ -78,7 +85,8 @@ def main() -> None:
         parser.error(f"--frames must be at least 2 and --turn at least 1, got {args.frames} and {args.turn}")
     checkouts = {"A": args.a.resolve(), "B": args.b.resolve()}  # the same folder twice: its noise level
     workers = {label: subprocess.Popen(
-        [sys.executable, "-c", _WORKER, str(checkout), str(args.sequence), str(args.frames), args.profile],
+        [sys.executable, "-c", _WORKER, str(checkout), str(args.sequence), str(args.frames), args.profile,
+         "serial" if args.serial else "default"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for label, checkout in checkouts.items()}
     frames = min(_reply(worker, checkouts[label])["frames"] for label, worker in workers.items())
     wall = {label: [] for label in checkouts}
@@ -97,7 +105,8 @@ def main() -> None:
         ates[label] = _reply(worker, checkouts[label])
         worker.wait()
     timed = frames - 1
-    print(f"{args.profile}, {args.sequence.name}, {frames} frames in turns of {args.turn}")
+    print(f"{args.profile}, {args.sequence.name}, {frames} frames in turns of {args.turn}"
+          + (", each worker on one thread (--serial)" if args.serial else ""))
     for label, checkout in checkouts.items():
         print(f"  {label} {checkout}: wall {1000 * sum(wall[label]) / timed:.2f} ms a frame, "
               f"CPU {1000 * sum(cpu[label]) / timed:.2f} ms a frame, ATE {ates[label]:.4f} cm")
