@@ -1,7 +1,7 @@
 """Two checkouts' offline tracking time a frame, compared in turns (A/B on a drifting machine).
 
     python bench/bench_ab.py CHECKOUT_A CHECKOUT_B SEQUENCE_DIR [--frames 300] [--turn 10]
-                             [--profile feature_metric]
+                             [--profile feature_metric] [--serial]
 
 This VM's speed drifts by up to half within minutes, so two runs a minute apart differ by more
 than most changes do (40-s live runs of the same code: up to 15 %). Here one worker process per
@@ -9,7 +9,9 @@ checkout loads the TUM-format sequence and a Slam of its own, and the two take t
 same ``--turn`` frames, swapping who goes first each turn: a speed swing hits both alike. The
 report gives each checkout's wall and CPU time a frame, its ATE, and B's time over A's in total
 and as the median (and quartiles) of the per-turn ratios; a checkout compared with itself gives
-1.00 +- a few per cent.
+1.00 +- a few per cent. ``--serial`` runs each worker on one thread, as the live tracker's
+stages do (OpenCV on the calling thread, side jobs inline): there matching and verification
+cost about twice their offline time.
 """
 
 from __future__ import annotations
