@@ -82,16 +82,11 @@ class DeviceFrame:
         if self._depth_samples is None:
             planes = np.empty((4, *self.depth.shape), np.float32)
             planes[0] = self.depth.cpu().numpy()
-            valid = np.greater(planes[0], 0, out=planes[1])
-            du, dv = planes[2], planes[3]
-            cv2.filter2D(planes[0], -1, _CENTRAL_DIFFERENCE, dst=du, borderType=cv2.BORDER_CONSTANT)
-            cv2.filter2D(planes[0], -1, _CENTRAL_DIFFERENCE.T, dst=dv, borderType=cv2.BORDER_CONSTANT)
-            # Kept where the pixel and both neighbours have depth (the 0/1 validity's product over
-            # the three; the image's border pixels lack a neighbour): slices, a third of an erode's time.
-            du[:, 1:-1] *= valid[:, :-2] * valid[:, 1:-1] * valid[:, 2:]
-            dv[1:-1] *= valid[:-2] * valid[1:-1] * valid[2:]
-            du[:, [0, -1]] = 0
-            dv[[0, -1]] = 0
+            np.greater(planes[0], 0, out=planes[1])
+            for plane, kernel in ((planes[2], _CENTRAL_DIFFERENCE), (planes[3], _CENTRAL_DIFFERENCE.T)):
+                cv2.filter2D(planes[0], -1, kernel, dst=plane, borderType=cv2.BORDER_CONSTANT)
+                plane *= cv2.erode(planes[1], np.ones(kernel.shape, np.uint8), borderType=cv2.BORDER_CONSTANT,
+                                   borderValue=0)
             self._depth_samples = torch.from_numpy(planes).to(self.depth.device)
         return self._depth_samples
 
