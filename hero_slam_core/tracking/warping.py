@@ -62,9 +62,8 @@ class WarpedPatch(NamedTuple):
     """Reference patches (N, P pixels) moved into the current frame at one relative pose.
     Points are channel first (see ``transform_points``)."""
 
-    points: torch.Tensor  # (3, N, P) plane points in the current camera
-    normalised: torch.Tensor  # (2, N, P) their normalised image coordinates
-    inverse_z: torch.Tensor  # (N, P) and 1 / z (see PinholeProjection.normalise)
+    normalised: torch.Tensor  # (2, N, P) the plane points' normalised image coordinates in the current camera
+    inverse_z: torch.Tensor  # (N, P) and their 1 / z (see PinholeProjection.normalise)
     grid: torch.Tensor  # their grid_sample coordinates, for sampling more planes there
     seen_depth: torch.Tensor  # (N, P) depth the current frame measures there
     seen_du: torch.Tensor  # (N, P) its derivatives in u and v
@@ -401,7 +400,7 @@ class WarpingTerm(TrackingTerm):
             agree = ((moved_z - seen_depth).abs() < self.cfg.occlusion_threshold * moved_z.abs()).all(-1)
             patch["consistent"] = (agree & patch["measured_valid"] & (seen_valid > 0.999).all(-1)).detach()
         visible = inside.detach() & patch["consistent"]
-        return WarpedPatch(moved_plane, normalised, inverse_z, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
+        return WarpedPatch(normalised, inverse_z, grid, seen_depth, seen_du, seen_dv, moved_measured, visible)
 
     def _patch_losses(self, patch, warped: WarpedPatch) -> tuple[torch.Tensor, torch.Tensor]:
         scale = patch["scale"][:, None]
