@@ -22,6 +22,7 @@ from .config import (
 from .datasets import KINDS, open_dataset
 from .datasets.base import BinnedSequence
 from .errors import UserError
+from .heap import keep_freed_buffers
 from .interrupts import terminate_as_interrupt
 
 log = logging.getLogger("hero_slam")
@@ -238,6 +239,7 @@ def _status(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    keep_freed_buffers()  # each frame's image buffers reuse the last one's pages
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         if args.command == "eval":

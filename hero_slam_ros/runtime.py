@@ -27,6 +27,7 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 
 from hero_slam_core.errors import UserError
+from hero_slam_core.heap import keep_freed_buffers
 from hero_slam_core.interrupts import hang_up_as_interrupt, interrupts_deferred
 from hero_slam_core.parallel import named_thread
 
@@ -406,6 +407,7 @@ def run_nodes(make_nodes: Callable[[], Sequence[Node]], name: str, args: list[st
     """
     honour_ctrl_c()
     hang_up_as_interrupt()
+    keep_freed_buffers()  # each frame's image buffers reuse the last one's pages
     transport_messages = use_large_image_transport()
     if switch_interval_s is not None:
         sys.setswitchinterval(switch_interval_s)
