@@ -27,6 +27,11 @@ _WORKER = r"""
 import json, sys, time
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
+try:  # as the CLI runs: freed buffers kept for reuse (checkouts before hero_slam_core.heap: not)
+    from hero_slam_core.heap import keep_freed_buffers
+    keep_freed_buffers()
+except ImportError:
+    pass
 from hero_slam_core.cli import build_config
 from hero_slam_core.datasets import open_dataset
 from hero_slam_core.evaluation import ate
