@@ -38,7 +38,7 @@ def _faults(mode: str, **env: str) -> tuple[int, str]:
 
 
 def test_kept_buffers_cost_no_page_faults():
-    """20 frames of 11 MB: about 2800 pages each by default (the heap's top goes back to the
+    """20 frames of 11 MB: about 1800 pages each by default (the heap's top goes back to the
     kernel each time), next to none with the buffers kept."""
     default, _ = _faults("default")
     kept, applied = _faults("keep")
