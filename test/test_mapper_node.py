@@ -91,7 +91,7 @@ class Graph(NodeGraph):
 
     spin_timeout = 30.0
 
-    def __init__(self, ctx: Context, **params):
+    def __init__(self, ctx: Context, record: bool = True, **params):
         overrides = [Parameter(k, value=v) for k, v in params.items()]
         self.mapper = MapperNode(context=ctx, parameter_overrides=overrides)
         super().__init__(ctx, self.mapper)
@@ -103,7 +103,7 @@ class Graph(NodeGraph):
             "pose": self.feeder.create_publisher(conv.PoseStamped, "keyframe/pose", qos),
         }
         self.received = defaultdict(list)
-        self.subs = [self.subscribe(self.feeder, self.received)]
+        self.subs = [self.subscribe(self.feeder, self.received)] if record else []  # record: the map outputs
 
     @staticmethod
     def subscribe(node, received):
@@ -228,6 +228,37 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
         "mesh.ply", "cloud.ply", "keyframe_trajectory.txt", "mesh.segment1.ply", "keyframe_trajectory.segment1.txt",
         f"mesh.{earlier}.ply", f"keyframe_trajectory.{earlier}.txt"}
     assert (save_dir / f"mesh.{earlier}.ply").read_text() == "earlier run"
+
+
+def test_the_map_is_published_only_while_subscribed_and_only_when_it_changed(graphs, room):
+    """No subscriber: the map is built, but neither mesh nor cloud is made or published (work
+    nobody would see). A subscriber joins: the mesh and cloud come within a period; then,
+    with no new keyframe, none again however many periods pass."""
+    graph = graphs(record=False)
+    graph.spin_until(lambda: all(p.get_subscription_count() for p in graph.pubs.values()), "the keyframe inputs")
+    t0 = start_ns()
+    for k, i in enumerate(KEYFRAMES):
+        graph.publish(room[i], t0 + k * 166_666_667)
+    counters = graph.mapper.counters
+    graph.spin_until(lambda: counters["keyframes"] == 3, "three keyframes mapped")
+    graph.spin_for(1.0)  # ten mesh and cloud periods
+    assert counters["mesh_published"] == counters["cloud_published"] == 0
+    late = defaultdict(list)
+    listener = rclpy.create_node("viewer", context=graph.feeder.context)
+    Graph.subscribe(listener, late)
+    graph.executor.add_node(listener)
+    try:
+        graph.spin_until(lambda: late["mesh"] and late["cloud"], "the mesh and cloud for the new subscriber")
+        published = (counters["mesh_published"], counters["cloud_published"])
+        assert published == (1, 1)
+        graph.spin_for(1.0)
+        assert (counters["mesh_published"], counters["cloud_published"]) == published  # unchanged map
+        graph.publish(room[3], t0 + 3 * 166_666_667)  # a new keyframe: published again
+        graph.spin_until(lambda: counters["mesh_published"] > published[0] and counters["cloud_published"] > published[1],
+                         "the changed map")
+    finally:
+        graph.executor.remove_node(listener)
+        listener.destroy_node()
 
 
 def test_the_map_is_saved_while_it_changes_so_a_killed_mapper_keeps_it(graphs, room, tmp_path):

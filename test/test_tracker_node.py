@@ -804,6 +804,131 @@ def test_parameters_file_and_remapping(context, room, tmp_path):
         graph.close()
 
 
+def _input_reliability(node) -> dict[str, ReliabilityPolicy]:
+    """Each input topic's reliability as requested by the node and as the graph discovered it."""
+    requested = {sub.topic_name: sub.qos_profile.reliability for sub in node.subscriptions
+                 if sub.topic_name in node.topics.values()}
+    assert set(requested) == set(node.topics.values())
+    discovered = {topic: [info.qos_profile.reliability for info in node.get_subscriptions_info_by_topic(topic)]
+                  for topic in requested}
+    return requested, discovered
+
+
+def test_the_defaults_a_user_relies_on(context):
+    """Without parameters: best-effort inputs (sensor_data, which every camera driver's
+    publishers match), a 0.02-s slop, the 5-s warning, poses in 'odom' to the image's frame,
+    the newest frame while busy, the feature_metric profile."""
+    rclpy.init(context=context)
+    node = TrackerNode(context=context, parameter_overrides=[Parameter("device", value="cpu")])
+    try:
+        p = node.params
+        assert (p["qos"], p["slop"], p["sync_warning_s"], p["odom_frame"], p["camera_frame"]) == \
+            ("sensor_data", 0.02, 5.0, "odom", "")
+        assert p["drop_backlog"] and p["path_length"] == 500 and node.cfg.tracking.profile == "feature_metric"
+        requested, discovered = _input_reliability(node)
+        assert set(requested.values()) == {ReliabilityPolicy.BEST_EFFORT}, requested
+        assert all(found == [ReliabilityPolicy.BEST_EFFORT] for found in discovered.values()), discovered
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize("qos, requested, discovered", [
+    ("reliable", ReliabilityPolicy.RELIABLE, ReliabilityPolicy.RELIABLE),
+    # Left to the RMW: Fast DDS's readers take the DDS standard's default, best effort.
+    ("system_default", ReliabilityPolicy.SYSTEM_DEFAULT, ReliabilityPolicy.BEST_EFFORT),
+])
+def test_the_input_qos_parameter_sets_every_input(context, qos, requested, discovered):
+    rclpy.init(context=context)
+    node = TrackerNode(context=context, parameter_overrides=[Parameter("device", value="cpu"),
+                                                             Parameter("qos", value=qos)])
+    try:
+        asked, found = _input_reliability(node)
+        assert set(asked.values()) == {requested}, asked
+        assert all(seen == [discovered] for seen in found.values()), found
+    finally:
+        node.destroy_node()
+
+
+def test_outputs_switched_off_have_no_publisher_and_the_others_carry_on(graphs, room):
+    graph = graphs(publish_odometry=False, publish_pose=False, publish_path=False)
+    graph.wait_matched(("transform",))
+    for topic in ("/odometry", "/pose", "/path"):
+        assert graph.feeder.count_publishers(topic) == 0, topic
+    t = start_ns()
+    for k in range(3):
+        graph.publish(room[k], t + k * PERIOD_NS)
+    graph.spin_until(lambda: len(graph.received["transform"]) == 3, "transforms of three frames")
+    graph.spin_for(0.1)
+    assert [conv.stamp_to_ns(m.header.stamp) for m in graph.received["transform"]] == graph.published
+    assert not any(graph.received[name] for name in ("odometry", "pose", "path"))
+
+
+def test_depth_in_other_units_is_read_with_depth_scale(graphs, room):
+    """16UC1 depth in half millimetres with depth_scale 0.0005: metres again (the keyframe the
+    node sends on carries them), and tracked to ground truth (read as millimetres the depths,
+    and with them the motion, would be twice as large)."""
+    graph = graphs(depth_scale=0.0005)
+    graph.wait_matched(("odometry", "keyframe/depth"))
+    t = start_ns()
+    for k, frame in enumerate(room[:4]):
+        depth = conv.depth_image(frame.depth, conv.ns_to_stamp(0), "d", depth_scale=0.0005)
+        graph.publish(frame, t + k * PERIOD_NS, depth=depth)
+    graph.spin_until(lambda: len(graph.received["odometry"]) == 4 and graph.received["keyframe/depth"],
+                     "odometry of four frames and the first keyframe")
+    depth, _ = conv.depth_to_metres(graph.received["keyframe/depth"][0])
+    np.testing.assert_allclose(depth, room[0].depth, atol=3e-4)
+    first = np.linalg.inv(room[0].gt_pose)
+    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:4]])
+    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    assert errors.max() < 0.02, errors
+
+
+def _distorted(frame, distortion: tuple[float, ...]):
+    """The frame as a lens with ``distortion`` (OpenCV's model) would have imaged it: each
+    distorted pixel samples the pinhole image where its ray lands (colour bilinear, depth nearest)."""
+    camera = frame.camera
+    k = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+    pixels = np.stack([u, v], -1).reshape(-1, 1, 2)
+    lands = cv2.undistortPoints(pixels, k, np.array(distortion), P=k).reshape(camera.height, camera.width, 2)
+    map_x, map_y = lands[..., 0].astype(np.float32), lands[..., 1].astype(np.float32)
+    color = cv2.remap(frame.color.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    depth = cv2.remap(frame.depth.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    return color, depth, replace(camera, distortion=distortion)
+
+
+def test_distorted_images_are_undistorted_with_the_camera_info_distortion(graphs, room):
+    """Frames through a lens with radial and tangential distortion (9 px at the corners), its
+    coefficients in camera_info's D: the node undistorts them, so the keyframes it sends on are
+    the pinhole images again (distortion-free camera_info) and the poses follow ground truth."""
+    distortion = (0.1, -0.05, 0.001, -0.001, 0.0)
+    graph = graphs()
+    graph.wait_matched(("odometry", "keyframe/color", "keyframe/depth", "keyframe/camera_info"))
+    t = start_ns()
+    for k, frame in enumerate(room[:6]):
+        color, depth, camera = _distorted(frame, distortion)
+        graph.publish(frame, t + k * PERIOD_NS, camera=camera,
+                      color=conv.rgb_image(color, conv.ns_to_stamp(0), "c"),
+                      depth=conv.depth_image(depth, conv.ns_to_stamp(0), "d", encoding="32FC1"))
+    graph.spin_until(lambda: len(graph.received["odometry"]) == 6
+                     and all(len(graph.received[f"keyframe/{part}"]) == 2 for part in ("color", "depth", "camera_info")),
+                     "odometry of six frames and two keyframes")
+    sent = graph.received["keyframe/camera_info"][1]
+    assert conv.camera_from_info(sent) == room[5].camera and not any(sent.d)
+    # The inner image (the corners lost pixels to the lens) matches the pinhole image again.
+    h, w = room[5].depth.shape
+    inner = (slice(h // 8, h - h // 8), slice(w // 8, w - w // 8))
+    undistorted = conv.image_to_rgb(graph.received["keyframe/color"][1])
+    as_sent, _, _ = _distorted(room[5], distortion)
+    assert np.abs(undistorted - room[5].color)[inner].mean() < 0.5 * np.abs(as_sent - room[5].color)[inner].mean()
+    depth, _ = conv.depth_to_metres(graph.received["keyframe/depth"][1])
+    assert np.median(np.abs(depth - room[5].depth)[inner]) < 1e-3
+    first = np.linalg.inv(room[0].gt_pose)
+    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:6]])
+    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    assert errors.max() < 0.02, errors
+
+
 def test_shipped_params_file_lists_every_parameter_with_a_comment():
     check_params_file(ROOT / "config" / "tracker.yaml", "tracker", TRACKER_SPECS)
 
