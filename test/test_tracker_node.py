@@ -49,7 +49,14 @@ from std_msgs.msg import Header
 from terminal import hang_up_after, start_in_terminal
 
 from hero_slam_core.config import config_path
-from hero_slam_core.datasets.synthetic import SyntheticSequence, generate_sequence
+from hero_slam_core.datasets.synthetic import (
+    DEPTH_SCALE,
+    SyntheticSequence,
+    generate_sequence,
+    sense_color,
+    sense_depth,
+)
+from hero_slam_core.datasets.synthetic_scene import make_scene, render_view
 from hero_slam_core.errors import UserError
 from hero_slam_core.geometry import PinholeCamera
 from hero_slam_core.io import read_tum_trajectory, rvl
@@ -531,6 +538,16 @@ def test_a_core_failure_is_logged_with_its_traceback_and_tracking_goes_on(graphs
 # ----------------------------------------------------------------------------- bad input
 
 
+def _half_a_turn_away(frame) -> tuple[np.ndarray, np.ndarray]:
+    """Colour and depth (metres) of the room (the fixture's scene, seed 0) seen from ``frame``'s
+    camera position turned half round about the vertical: what a teleported camera shows."""
+    turn = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 degrees about world z
+    pose = frame.gt_pose.copy()
+    pose[:3, :3] = turn[:3, :3] @ pose[:3, :3]
+    view = render_view(make_scene(0), frame.camera, pose)
+    return sense_color(view, 0.0, None, 0.0) / 255.0, sense_depth(view, None) / DEPTH_SCALE
+
+
 def test_bad_input_warns_and_the_next_good_frame_is_processed(graphs, room):
     """Each problem: a warning of its kind naming it, the node alive, the next good frame tracked.
 
@@ -625,6 +642,14 @@ def test_bad_input_warns_and_the_next_good_frame_is_processed(graphs, room):
     warned("lost", lambda: graph.publish(frame, stamp(), color=noise), "tracking lost")
     assert graph.received["odometry"][-2].pose.covariance[0] == conv.TRACKING_VARIANCE["lost"]
     assert len(graph.received["pose"]) == poses + 2  # no pose for the lost frame
+    # A huge jump in pose (a cut in the bag, a camera carried off): the room's far side, half a
+    # turn from where the camera was a frame before. Lost, said so, and no pose; then tracked again.
+    frame = next(frames)
+    far_color, far_depth = _half_a_turn_away(frame)
+    warned("lost", lambda: graph.publish(frame, stamp(), color=conv.rgb_image(far_color, conv.ns_to_stamp(0), "c"),
+                                         depth=conv.depth_image(far_depth, conv.ns_to_stamp(0), "d")), "tracking lost")
+    assert graph.received["odometry"][-2].pose.covariance[0] == conv.TRACKING_VARIANCE["lost"]
+    assert len(graph.received["pose"]) == poses + 3  # the good frames' only
 
     # camera_info with a zero focal length is ignored; the previous camera stays in use.
     bad_info = conv.camera_info(frame.camera, conv.ns_to_stamp(stamp()), "c")
