@@ -82,6 +82,7 @@ NODE_NAME = "tracker"
 TRUSTED_STATES = ("init", "ok", "weak")  # states whose pose goes to pose / transform / path
 _WATCHDOG_PERIOD_S = 0.25
 _NS = 1_000_000_000
+_AHEAD_OF_THE_CLOCK_NS = _NS  # colour stamps later than this node's clock by more: warned about
 COUNTERS = (
     "color", "depth", "camera_info", "synced", "processed", "keyframes", "resets", "errors", "invalid",
     "invalid_depth_pixels", "dropped_busy", "dropped_paused", "dropped_reset", "dropped_time",
@@ -347,8 +348,26 @@ class TrackerNode(WorkerNode):
                        f"-> {ns / _NS:.6f}, more than max_forward_jump_s = {self.params['max_forward_jump_s']} s): "
                        "starting a new trajectory")
             self._restart()
+        self._warn_if_ahead_of_the_clock(ns)
         self._last_color_ns = ns
         self._feed("color", ns / _NS, msg)
+
+    def _warn_if_ahead_of_the_clock(self, ns: int) -> None:
+        """A frame stamped in this node's future was taken by a clock that is not this node's:
+        tracked as stamped (its stamps order the frames), but whoever pairs its outputs with
+        other data by time should know."""
+        now = self.get_clock().now().nanoseconds
+        if ns - now <= _AHEAD_OF_THE_CLOCK_NS:
+            return
+        ahead = (ns - now) / _NS
+        if self.get_parameter("use_sim_time").value:
+            cause = ("no /clock has arrived yet (use_sim_time is set: play the bag with --clock)" if now == 0 else
+                     "the frames come faster than /clock (play the bag with --clock, and nothing else publishing it)")
+        else:
+            cause = ("the camera's clock is not this machine's: synchronise them (chrony, PTP), or stamp the images "
+                     "on this machine")
+        self._warn("time_future", f"colour image stamped {ahead:.3f} s ahead of this node's clock ({ns / _NS:.6f} "
+                   f"against {now / _NS:.6f}): {cause}; tracked as stamped")
 
     def _on_depth(self, msg: Image) -> None:
         self.counters["depth"] += 1

@@ -44,6 +44,7 @@ from rosgraph import (
     stats_lines,
     values,
 )
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 from terminal import hang_up_after, start_in_terminal
@@ -676,6 +677,9 @@ def test_bad_input_warns_and_the_next_good_frame_is_processed(graphs, room):
     # A frame far in the future: a new trajectory.
     warned("time_forward", lambda: graph.publish(next(frames), stamp(20 * 10**9)), "jumped 20.0")
     assert counters["resets"] == resets + 2 and counters["state_init"] == initialised + 4
+    # ... and 20 s ahead of the node's clock too: the camera's clock is not this machine's.
+    assert node.warnings["time_future"] >= 1 and "s ahead of this node's clock" in node.last_warnings["time_future"]
+    assert "the camera's clock is not this machine's" in node.last_warnings["time_future"]
     assert counters["errors"] == 0 and node.warnings["error"] == 0
 
 
@@ -952,6 +956,34 @@ def test_distorted_images_are_undistorted_with_the_camera_info_distortion(graphs
     truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:6]])
     errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
     assert errors.max() < 0.02, errors
+
+
+def test_use_sim_time_follows_clock_and_frames_ahead_of_it_are_warned_about(graphs, room):
+    """With use_sim_time the node's clock is /clock's: frames stamped on it track without a
+    word, while one stamped before any /clock arrived, or 5 s ahead of it, is warned about
+    (a bag played without --clock, or against another clock) and still tracked as stamped."""
+    graph = graphs(use_sim_time=True)
+    clock = graph.feeder.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+    graph.wait_matched(("odometry",))
+    node = graph.tracker
+    sim = 1_000 * PERIOD_NS  # simulated time starts 33 s in
+
+    def tick(ns: int) -> None:
+        clock.publish(Clock(clock=conv.ns_to_stamp(ns)))
+        graph.spin_until(lambda: node.get_clock().now().nanoseconds == ns, "the node's clock to follow /clock")
+
+    graph.publish(room[0], sim)  # no /clock yet: the node's clock is at 0
+    assert "no /clock has arrived yet" in node.last_warnings["time_future"]
+    for k in range(1, 4):
+        tick(sim + k * PERIOD_NS)
+        graph.publish(room[k], sim + k * PERIOD_NS)
+    assert node.warnings["time_future"] == 1
+    graph.publish(room[4], sim + 4 * PERIOD_NS + 5 * 10**9)
+    assert node.warnings["time_future"] == 2
+    assert "5.033 s ahead of this node's clock" in node.last_warnings["time_future"]  # of the last tick
+    assert "faster than /clock" in node.last_warnings["time_future"]
+    graph.spin_until(lambda: len(graph.received["odometry"]) == 4, "every frame's odometry but the last's")
+    assert [conv.stamp_to_ns(m.header.stamp) for m in graph.received["odometry"]] == graph.published[:4]
 
 
 def test_shipped_params_file_lists_every_parameter_with_a_comment():
