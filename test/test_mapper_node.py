@@ -185,6 +185,19 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     assert conv.stamp_to_ns(transform.header.stamp) == last_ns
     shift = transform.transform.translation
     assert np.linalg.norm([shift.x, shift.y, shift.z]) < 0.02  # ground-truth poses barely move
+    # It is bundle adjustment's correction (refined @ inverse of as tracked), not a placeholder:
+    # the newest message gives the builder's (which may still be adjusting: the next is on its way).
+    def entries(t):
+        return np.array([t.translation.x, t.translation.y, t.translation.z, t.rotation.x, t.rotation.y,
+                         t.rotation.z, t.rotation.w])
+
+    def published_is_current() -> bool:
+        correction = graph.mapper.builder.correction()
+        expected = conv.transform_stamped(correction, got["map_to_odom"][-1].header.stamp, "map", "odom")
+        return np.abs(entries(got["map_to_odom"][-1].transform) - entries(expected.transform)).max() < 1e-5
+
+    graph.spin_until(published_is_current, "map_to_odom to carry the builder's correction")
+    assert np.abs(graph.mapper.builder.correction() - np.eye(4)).max() > 1e-5  # the poses did move a little
 
     # Latched: a subscriber that joins now still gets the newest mesh and cloud.
     late = defaultdict(list)
