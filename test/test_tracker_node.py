@@ -507,9 +507,46 @@ def test_backlog_while_busy(graphs, room, monkeypatch, drop_backlog):
     dropped = node.counters["dropped_busy"]
     if drop_backlog:
         assert kept == [0, 5] and dropped == 4 and node.warnings["backlog"] == 0
+        # The stats line counts them: 2 of 6 tracked, 4 dropped while busy.
+        (line,) = stats_lines(node)
+        assert "dropped in the last" in line and ": 4 (busy 4, paused 0, sync 0, time 0, invalid 0)" in line, line
+        tracked, received = map(float, re.match(r"([\d.]+) frames/s tracked of ([\d.]+)/s received", line).groups())
+        assert received / tracked == pytest.approx(3.0, rel=0.15), line
     else:
         assert kept == sorted(kept) and kept[0] == 0 and kept[-2:] == [4, 5], kept  # the oldest were dropped
         assert 1 <= dropped <= 2 and len(kept) + dropped == 6 and node.warnings["backlog"] == dropped
+
+
+class _RecordingLogger:
+    """A node's logger that keeps what it logs at info level (and logs it as before)."""
+
+    def __init__(self, logger):
+        self.logger, self.info_lines = logger, []
+
+    def info(self, message, **kwargs):
+        self.info_lines.append(message)
+        return self.logger.info(message, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.logger, name)
+
+
+def test_the_stats_line_comes_every_stats_period_while_frames_arrive(graphs, room):
+    graph = graphs(stats_period_s=0.3)
+    node = graph.tracker
+    recording = _RecordingLogger(node.get_logger())
+    node.get_logger = lambda: recording
+    graph.wait_matched()
+    t = start_ns()
+    for k in range(4):  # a frame every 0.4 s: each stats period sees at most one
+        graph.publish(room[k], t + k * 400_000_000)
+        graph.spin_for(0.4)
+    graph.spin_until(lambda: node.counters["processed"] == 4, "four frames tracked")
+    graph.spin_for(0.4)
+    lines = [line for line in recording.info_lines if "frames/s tracked" in line]
+    assert 3 <= len(lines) <= 8, lines  # a period with an arrival or a tracked frame has one
+    graph.spin_for(0.9)  # three periods with nothing arriving: no line (the watchdog speaks instead)
+    assert len([line for line in recording.info_lines if "frames/s tracked" in line]) == len(lines)
 
 
 class FailingSlam(Slam):
