@@ -75,6 +75,7 @@ def test_install_layout_and_the_ament_index(workspace):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("exe, expect", [("tracker", "profile feature_metric on cpu"),
+                                         ("mapper", "keyframes from /keyframe/color"),
                                          ("slam", "profile hybrid on cpu")])
 def test_ros2_run_starts_and_stops_cleanly(workspace, exe, expect):
     run = ('exec "$(python -c \'from ament_index_python.packages import get_package_prefix; '

@@ -26,7 +26,7 @@ import yaml
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph import (
     DiagnosticsRecorder,
     NodeGraph,
@@ -199,7 +199,12 @@ def test_maps_keyframes_into_latched_mesh_and_cloud_on_the_surfaces(graphs, room
     graph.spin_until(published_is_current, "map_to_odom to carry the builder's correction")
     assert np.abs(graph.mapper.builder.correction() - np.eye(4)).max() > 1e-5  # the poses did move a little
 
-    # Latched: a subscriber that joins now still gets the newest mesh and cloud.
+    # Latched: reliable and transient local as the graph sees the publishers, so a subscriber
+    # that joins now still gets the newest mesh and cloud.
+    for topic in ("/mesh", "/cloud", "/map_to_odom"):
+        (info,) = graph.feeder.get_publishers_info_by_topic(topic)
+        assert (info.qos_profile.reliability, info.qos_profile.durability) == \
+            (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL), topic
     late = defaultdict(list)
     listener = rclpy.create_node("late", context=graph.feeder.context)
     Graph.subscribe(listener, late)

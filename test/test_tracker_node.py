@@ -896,6 +896,12 @@ def test_the_defaults_a_user_relies_on(context):
         assert all(found == [ReliabilityPolicy.BEST_EFFORT] for found in discovered.values()), discovered
     finally:
         node.destroy_node()
+    hybrid = TrackerNode(context=context, parameter_overrides=[Parameter("device", value="cpu"),
+                                                               Parameter("profile", value="hybrid")])
+    try:  # the profile parameter overrides the default
+        assert hybrid.cfg.tracking.profile == "hybrid" and hybrid.cfg.warping.gn_patches != node.cfg.warping.gn_patches
+    finally:
+        hybrid.destroy_node()
 
 
 @pytest.mark.parametrize("qos, requested, discovered", [
