@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import textwrap
@@ -25,6 +26,7 @@ import trimesh
 import yaml
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph import (
@@ -672,6 +674,57 @@ def test_a_mapper_killed_outright_leaves_a_record_the_next_mapper_gives_the_nice
     assert out.count("at niceness 7 too") == 2, out  # each mapper raised it
     assert re.search(r"at the end: /autogroup-\d+ nice 0", out), out
     assert list((tmp_path / "hero_slam").iterdir()) == []  # the second mapper's record went with it
+
+
+@pytest.mark.slow
+def test_ctrl_c_saves_the_map_of_a_mapper_process(context, room, quick_yaml, tmp_path):
+    """The mapper executable in its own process, as a user runs it, fed three keyframes over the
+    graph: Ctrl-C writes the mesh and the keyframe trajectory into save_dir and exits 0."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu",
+         "-p", "dataset_config:=synthetic", "-p", f"config_files:=[{quick_yaml}]", "-p", f"save_dir:={tmp_path}",
+         "-p", "voxel:=0.1", "-p", "cloud_period_s:=0.1"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init(context=context)
+    feeder = rclpy.create_node("feeder", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(feeder)
+    qos = QoSProfile(depth=10)
+    pubs = {name: feeder.create_publisher(kind, f"keyframe/{name}", qos) for name, kind in (
+        ("camera_info", CameraInfo), ("color", Image), ("depth", Image), ("pose", conv.PoseStamped))}
+    clouds = []
+    feeder.create_subscription(PointCloud2, "cloud", clouds.append, RECORDER_QOS)
+
+    def spin_until(condition, what, timeout=90.0):
+        end = time.monotonic() + timeout
+        while not condition():
+            assert process.poll() is None, process.communicate()[0]
+            assert time.monotonic() < end, f"timed out waiting for {what}"
+            executor.spin_once(timeout_sec=0.05)
+
+    try:
+        spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), "the mapper's subscriptions")
+        t0 = start_ns()
+        for k, i in enumerate(KEYFRAMES):
+            stamp = conv.ns_to_stamp(t0 + k * 166_666_667)
+            pubs["camera_info"].publish(conv.camera_info(room[i].camera, stamp, "camera"))
+            pubs["color"].publish(conv.rgb_image(room[i].color, stamp, "camera"))
+            pubs["depth"].publish(conv.depth_image(room[i].depth, stamp, "camera", encoding="32FC1"))
+            pubs["pose"].publish(conv.pose_stamped(room[i].gt_pose, stamp, "odom"))
+        last_ns = t0 + 2 * 166_666_667
+        spin_until(lambda: clouds and conv.stamp_to_ns(clouds[-1].header.stamp) == last_ns, "the three keyframes' map")
+        process.send_signal(signal.SIGINT)
+        out, _ = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        feeder.destroy_node()
+    assert process.returncode == 0 and "Traceback" not in out, out
+    stamps, poses = read_tum_trajectory(tmp_path / "keyframe_trajectory.txt")
+    assert stamps.tolist() == pytest.approx([(t0 + k * 166_666_667) / 1e9 for k in range(3)])
+    np.testing.assert_allclose(poses[:, :3, 3], [room[i].gt_pose[:3, 3] for i in KEYFRAMES], atol=0.02)
+    assert len(read_mesh(tmp_path / "mesh.ply").faces) > 100
 
 
 def test_maps_the_keyframes_of_a_tracker_node(context, tmp_path):
