@@ -85,7 +85,7 @@ _NS = 1_000_000_000
 _AHEAD_OF_THE_CLOCK_NS = _NS  # colour stamps later than this node's clock by more: warned about
 COUNTERS = (
     "color", "depth", "camera_info", "synced", "processed", "keyframes", "resets", "errors", "invalid",
-    "invalid_depth_pixels", "dropped_busy", "dropped_paused", "dropped_reset", "dropped_time",
+    "invalid_depth_pixels", "dropped_busy", "dropped_paused", "dropped_reset", "dropped_time", "stamps_ahead",
     *(f"state_{state}" for state in STATES),
 )
 
@@ -355,17 +355,21 @@ class TrackerNode(WorkerNode):
     def _warn_if_ahead_of_the_clock(self, ns: int) -> None:
         """A frame stamped in this node's future was taken by a clock that is not this node's:
         tracked as stamped (its stamps order the frames), but whoever pairs its outputs with
-        other data by time should know."""
+        other data by time should know (counted in ``stamps_ahead``, a WARN on /diagnostics)."""
         now = self.get_clock().now().nanoseconds
         if ns - now <= _AHEAD_OF_THE_CLOCK_NS:
             return
+        self.counters["stamps_ahead"] += 1
         ahead = (ns - now) / _NS
-        if self.get_parameter("use_sim_time").value:
-            cause = ("no /clock has arrived yet (use_sim_time is set: play the bag with --clock)" if now == 0 else
-                     "the frames come faster than /clock (play the bag with --clock, and nothing else publishing it)")
-        else:
+        if not self.get_parameter("use_sim_time").value:
             cause = ("the camera's clock is not this machine's: synchronise them (chrony, PTP), or stamp the images "
                      "on this machine")
+        elif now == 0:
+            cause = "no /clock message has arrived yet (use_sim_time is set: a bag played with --clock publishes it)"
+        elif ahead <= self.params["max_forward_jump_s"]:
+            cause = "the frames run ahead of /clock (is it published often enough for the playback rate?)"
+        else:
+            cause = "the images carry stamps of another clock than /clock's"
         self._warn("time_future", f"colour image stamped {ahead:.3f} s ahead of this node's clock ({ns / _NS:.6f} "
                    f"against {now / _NS:.6f}): {cause}; tracked as stamped")
 
@@ -537,6 +541,9 @@ class TrackerNode(WorkerNode):
         if delta["invalid"]:
             health.problem(WARN, f"{delta['invalid']} frames rejected in the last {period:.3g} s, the last: "
                            f"{self._last_rejection}")
+        if delta["stamps_ahead"]:
+            health.problem(WARN, f"{delta['stamps_ahead']} frames stamped ahead of this node's clock in the last "
+                           f"{period:.3g} s, the last: {first_line(self.last_warnings.get('time_future', ''))}")
         if delta["dropped_busy"] > delta["processed"]:  # slower than half the input rate
             health.problem(WARN, f"tracking {rate:.1f} of {received:.1f} frames/s received: the others are "
                            "dropped while busy")

@@ -683,7 +683,7 @@ def test_ctrl_c_saves_the_map_of_a_mapper_process(context, room, quick_yaml, tmp
     process = subprocess.Popen(
         [sys.executable, "-m", "hero_slam_ros.mapper", "--ros-args", "-p", "device:=cpu",
          "-p", "dataset_config:=synthetic", "-p", f"config_files:=[{quick_yaml}]", "-p", f"save_dir:={tmp_path}",
-         "-p", "voxel:=0.1", "-p", "cloud_period_s:=0.1"],
+         "-p", "voxel:=0.1", "-p", "cloud_period_s:=0.1", "-p", "save_period_s:=0.0"],  # saved on Ctrl-C only
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init(context=context)
     feeder = rclpy.create_node("feeder", context=context)

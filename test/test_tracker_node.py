@@ -18,7 +18,7 @@ import sys
 import textwrap
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import replace
 from pathlib import Path
 
@@ -64,7 +64,7 @@ from hero_slam_core.io import read_tum_trajectory, rvl
 from hero_slam_core.slam import Slam
 from hero_slam_ros import conversions as conv
 from hero_slam_ros import tracker as tracker_module
-from hero_slam_ros.diagnostics import level_of
+from hero_slam_ros.diagnostics import WARN, level_of
 from hero_slam_ros.parameters import ParameterError
 from hero_slam_ros.runtime import EXECUTOR_VARIABLE, check_qos_overrides, make_executor
 from hero_slam_ros.status import status_lines
@@ -891,6 +891,7 @@ def test_the_defaults_a_user_relies_on(context):
         assert (p["qos"], p["slop"], p["sync_warning_s"], p["odom_frame"], p["camera_frame"]) == \
             ("sensor_data", 0.02, 5.0, "odom", "")
         assert p["drop_backlog"] and p["path_length"] == 500 and node.cfg.tracking.profile == "feature_metric"
+        assert p["stats_period_s"] == 5.0  # the rate, drops and latency logged every few seconds
         requested, discovered = _input_reliability(node)
         assert set(requested.values()) == {ReliabilityPolicy.BEST_EFFORT}, requested
         assert all(found == [ReliabilityPolicy.BEST_EFFORT] for found in discovered.values()), discovered
@@ -919,6 +920,25 @@ def test_the_input_qos_parameter_sets_every_input(context, qos, requested, disco
         assert all(seen == [discovered] for seen in found.values()), found
     finally:
         node.destroy_node()
+
+
+def test_the_slop_parameter_decides_which_images_pair(graphs, room):
+    """Depth 8 ms after its colour image: paired with the default slop (0.02 s, as the jittered
+    test's 6 ms are), never with slop 0.005 (counted as dropped by the synchroniser)."""
+    graph = graphs(slop=0.005)
+    graph.wait_matched()
+    node = graph.tracker
+    t = start_ns()
+    for k in range(4):
+        graph.publish(room[k], t + k * PERIOD_NS, depth_offset_ns=8_000_000)
+    graph.spin_for(0.3)
+    assert node.counters["synced"] == 0 and node._counts()["dropped_sync"] >= 3, node._counts()
+    graph.close()
+    wide = graphs()  # the default slop
+    wide.wait_matched()
+    for k in range(4):
+        wide.publish(room[k], t + (10 + k) * PERIOD_NS, depth_offset_ns=8_000_000)
+    wide.spin_until(lambda: wide.tracker.counters["synced"] >= 3, "the 8-ms pairs")
 
 
 def test_outputs_switched_off_have_no_publisher_and_the_others_carry_on(graphs, room):
@@ -1016,7 +1036,7 @@ def test_use_sim_time_follows_clock_and_frames_ahead_of_it_are_warned_about(grap
         graph.spin_until(lambda: node.get_clock().now().nanoseconds == ns, "the node's clock to follow /clock")
 
     graph.publish(room[0], sim)  # no /clock yet: the node's clock is at 0
-    assert "no /clock has arrived yet" in node.last_warnings["time_future"]
+    assert "no /clock message has arrived yet" in node.last_warnings["time_future"]
     for k in range(1, 4):
         tick(sim + k * PERIOD_NS)
         graph.publish(room[k], sim + k * PERIOD_NS)
@@ -1024,7 +1044,11 @@ def test_use_sim_time_follows_clock_and_frames_ahead_of_it_are_warned_about(grap
     graph.publish(room[4], sim + 4 * PERIOD_NS + 5 * 10**9)
     assert node.warnings["time_future"] == 2
     assert "5.033 s ahead of this node's clock" in node.last_warnings["time_future"]  # of the last tick
-    assert "faster than /clock" in node.last_warnings["time_future"]
+    assert "the frames run ahead of /clock" in node.last_warnings["time_future"]
+    assert node.counters["stamps_ahead"] == 2
+    health = node.health(1.0, Counter(stamps_ahead=1))  # a period with one such frame: a WARN on /diagnostics
+    prefix = "1 frames stamped ahead of this node's clock in the last 1 s, the last: colour image stamped 5.033 s"
+    assert any(level == WARN and text.startswith(prefix) for level, text in health.problems), health.problems
     graph.spin_until(lambda: len(graph.received["odometry"]) == 4, "every frame's odometry but the last's")
     assert [conv.stamp_to_ns(m.header.stamp) for m in graph.received["odometry"]] == graph.published[:4]
 
