@@ -281,6 +281,30 @@ def test_the_map_is_published_only_while_subscribed_and_only_when_it_changed(gra
         listener.destroy_node()
 
 
+def test_a_changing_map_is_published_at_most_once_a_period(graphs, room):
+    """Keyframes back to back change the map several times a second: the mesh and the cloud
+    still go out at most once per mesh_period_s / cloud_period_s (1 s here), and more than once."""
+    graph = graphs(mesh_period_s=1.0, cloud_period_s=1.0)
+    graph.wait_matched()
+    counters = graph.mapper.counters
+    published = {"mesh": [], "cloud": []}  # when each publication was counted
+
+    def note() -> bool:
+        for what, times in published.items():
+            times.extend([time.monotonic()] * (counters[f"{what}_published"] - len(times)))
+        return False
+
+    t0 = start_ns()
+    for k, i in enumerate(KEYFRAMES):
+        graph.publish(room[i], t0 + k * 166_666_667)
+        graph.spin_until(lambda k=k: note() or counters["keyframes"] == k + 1, "the keyframe mapped")
+    end = time.monotonic() + 2.5
+    graph.spin_until(lambda: note() or time.monotonic() > end, "two and a half seconds more")
+    for what, times in published.items():
+        assert len(times) >= 2, (what, times)
+        assert min(np.diff(times)) > 0.9, (what, np.diff(times))
+
+
 def test_the_map_is_saved_while_it_changes_so_a_killed_mapper_keeps_it(graphs, room, tmp_path):
     save_dir = tmp_path / "map"
     graph = graphs(save_dir=str(save_dir), save_period_s=0.001)  # after every change
