@@ -117,6 +117,12 @@ class TrackingConfig:
     # Levenberg-Marquardt steps on the warping residuals before the loss iterations (0 = none);
     # see tracking/gauss_newton.py.
     gauss_newton_iterations: int = 4
+    # A tracked pose that moved faster than this from the last trusted one (over the frames'
+    # stamps, at least a 30-Hz frame's time) is wrong matches that verified, not motion: the
+    # frame is lost and keeps the previous pose. 0 = no limit. Hand-held cameras stay under
+    # 2 m/s and 300 deg/s.
+    max_speed_m_s: float = 10.0
+    max_turn_deg_s: float = 720.0
 
 
 @dataclass
@@ -345,6 +351,8 @@ def check_choices(config: SlamConfig, where: str = "config") -> None:
         ("features.retry_orb_fast_threshold", f.retry_orb_fast_threshold, 1 <= f.retry_orb_fast_threshold <= 255,
          "in [1, 255] (a FAST grey-level difference)"),
         ("tracking.gauss_newton_iterations", t.gauss_newton_iterations, t.gauss_newton_iterations >= 0, ">= 0"),
+        *((f"tracking.{key}", getattr(t, key), getattr(t, key) >= 0, ">= 0 (0 = no limit)")
+          for key in ("max_speed_m_s", "max_turn_deg_s")),
         ("tracking.min_inlier_spread", t.min_inlier_spread, 0 <= t.min_inlier_spread <= 1,
          "in [0, 1] (a share of an evenly covered image's spread; 0 = off)"),
         ("tracking.reference_keep_inliers", t.reference_keep_inliers, 0 < t.reference_keep_inliers <= 1,

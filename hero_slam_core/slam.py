@@ -15,7 +15,7 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -27,7 +27,7 @@ from .features import make_front_end, make_retry_front_end
 from .features.base import FrameFeatures, luminance
 from .field import SceneField
 from .frames import DeviceFrame
-from .geometry import PinholeCamera
+from .geometry import PinholeCamera, to_host
 from .keyframes import KeyframeDatabase
 from .mapping.bounds import configured_bounds
 from .mapping.export import MeshSource, keyframe_cloud
@@ -41,6 +41,7 @@ from .tracking.correspondence import (
     PosedView,
     Relocaliser,
 )
+from .tracking.quality import implausible_motion
 from .tracking.terms import RenderingTerm, TrackingContext, TrackingTerm
 from .tracking.tracker import (
     Tracker,
@@ -186,6 +187,7 @@ class Slam:
             self._last_pose: torch.Tensor | None = None
             self._before_last_pose: torch.Tensor | None = None
             self._last_stamps: tuple[float | None, float | None] = (None, None)  # of those two poses
+            self._trusted: tuple[np.ndarray, float] | None = None  # the last tracked (not lost) pose, host, and stamp
             self._since_keyframe = 0
             self._since_map = 0
             self._last_keyframe_id: int | None = None
@@ -299,6 +301,7 @@ class Slam:
             init_ms = 1000 * (time.perf_counter() - start)
             self._record(frame.index, frame.timestamp, pose, keyframe=True)
             self._remember(pose, frame.timestamp)
+            self._trusted = (start_pose, frame.timestamp)
             if features is not None:
                 self._keep_reference(device_frame, frame, features, pose, keyframe=True, tracked_against=None)
             return FrameResult(frame.index, frame.timestamp, start_pose, "init", is_keyframe=True, quality=1.0,
@@ -307,6 +310,7 @@ class Slam:
         start = time.perf_counter()
         outcome = self._track(device_frame, features, prepared.matched)
         result, message, features = outcome.result, outcome.message, outcome.features
+        result, message = self._judge_motion(result, message, frame.timestamp)
         device_frame.release_depth_lookups()
         track_ms = prepared.prepare_ms + 1000 * (time.perf_counter() - start)
         self.timings["track_ms"].append(track_ms)
@@ -346,6 +350,22 @@ class Slam:
             is_keyframe=is_keyframe, loss=result.loss, quality=result.quality, inliers=result.inliers,
             timings_ms={"track_ms": track_ms, "map_ms": map_ms}, message=message,
         )
+
+    def _judge_motion(self, result: TrackingResult, message: str, timestamp: float) -> tuple[TrackingResult, str]:
+        """A tracked pose the camera cannot have reached since the last trusted one (see
+        ``tracking.max_speed_m_s``) is lost and keeps the previous pose, so the next frame starts
+        from where the camera was; otherwise the pose becomes the trusted one."""
+        if result.state == "lost":
+            return result, message
+        pose = to_host(result.pose)
+        if self._trusted is not None:
+            t = self.cfg.tracking
+            jump = implausible_motion(self._trusted[0], pose, timestamp - self._trusted[1], t.max_speed_m_s,
+                                      t.max_turn_deg_s)
+            if jump is not None:
+                return replace(result, state="lost", quality=0.0, pose=self._last_pose.clone()), jump
+        self._trusted = (pose, timestamp)
+        return result, message
 
     def _track(self, frame: DeviceFrame, features, matched: Matched) -> _TrackOutcome:
         """Track from the motion-model and feature-based candidates; relocalise when lost.

@@ -204,3 +204,33 @@ def test_interrupted_run_still_writes_outputs(tiny, tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["interrupted"] is True and metrics["frames"] == 5
     assert metrics["ate_rmse_cm"] is not None
+
+
+def test_a_pose_that_moved_impossibly_fast_is_lost_and_keeps_the_previous_pose(tmp_path):
+    """feature_metric on the synthetic room: frames 0-4 at 30 Hz, then frame 10 (6 cm further)
+    stamped 1 ms after frame 4. It verifies and tracks; at a 1 m/s limit that is impossibly fast
+    (6 cm over the 1/30-s floor): lost, at frame 4's pose. Frame 5, 33 ms after frame 4, tracks
+    again. With the default limit (10 m/s) frame 10 is tracked."""
+    from hero_slam_core.cli import build_config
+
+    root = generate_sequence(tmp_path / "room", n_frames=11, width=320, height=240, seed=0)
+    sequence = open_dataset("synthetic", root)
+    frames = [sequence[i] for i in range(11)]
+    stamp4 = frames[4].timestamp
+    jumped = Frame(frames[10].index, stamp4 + 0.001, frames[10].color, frames[10].depth, frames[10].camera)
+    after = Frame(frames[5].index, stamp4 + 1 / 30, frames[5].color, frames[5].depth, frames[5].camera)
+    for limit, expected in ((1.0, "lost"), (10.0, "ok")):
+        cfg = build_config("synthetic", [], "cpu", False, profile="feature_metric")
+        cfg.tracking.max_speed_m_s = limit
+        slam = Slam(cfg, sequence.camera)
+        slam.process(frames[0], initial_pose=frames[0].gt_pose)
+        results = [slam.process(frame) for frame in frames[1:5]]
+        assert [r.state for r in results] == ["ok"] * 4
+        result = slam.process(jumped)
+        assert result.state == expected, result
+        if expected == "lost":
+            assert result.message.startswith("the pose jumped 0.0") and "tracking.max_speed_m_s = 1" in result.message
+            np.testing.assert_allclose(result.pose, results[-1].pose, atol=1e-6)
+        else:
+            assert np.linalg.norm(result.pose[:3, 3] - frames[10].gt_pose[:3, 3]) < 0.02
+        assert slam.process(after).state == "ok"

@@ -16,7 +16,7 @@ from hero_slam_core.geometry import (
     se3_exp,
     update_pose,
 )
-from hero_slam_core.tracking.quality import TrackingQuality
+from hero_slam_core.tracking.quality import TrackingQuality, implausible_motion
 from hero_slam_core.tracking.terms import RenderingTerm, TrackingContext
 from hero_slam_core.tracking.tracker import (
     MAX_MOTION_EXTRAPOLATION,
@@ -130,3 +130,27 @@ def test_quality_states_from_loss_ratio():
     assert quality.assess(1.0, 0.9)[1] == pytest.approx(1.0)
     assert quality.assess(1.0, 0.9, inliers=200, clustered=True)[0] == "weak"  # crowded inliers: at best weak
     assert quality.assess(1.0, 0.9, inliers=200)[0] == "ok"
+
+
+def test_a_motion_faster_than_the_limits_is_implausible():
+    """10 m/s and 720 deg/s, over at least a 30-Hz frame's time (a driver's bunched stamps are
+    not a camera thrown across the room)."""
+    start = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, 0.5]))
+
+    def moved(turn_deg=0.0, metres=0.0):
+        step = np.eye(4)
+        step[:3, :3] = se3_exp(np.array([0.0, np.radians(turn_deg), 0.0, 0.0, 0.0, 0.0]))[:3, :3]
+        step[:3, 3] = [metres, 0.0, 0.0]
+        return start @ step
+
+    limits = (10.0, 720.0)
+    assert implausible_motion(start, moved(metres=0.30), 1 / 30, *limits) is None  # 9 m/s
+    text = implausible_motion(start, moved(metres=0.40), 1 / 30, *limits)  # 12 m/s
+    assert text.startswith("the pose jumped 0.40 m and 0 deg in 0.033 s since the last tracked frame")
+    assert implausible_motion(start, moved(turn_deg=30.0), 1 / 30, *limits) is not None  # 900 deg/s
+    assert implausible_motion(start, moved(turn_deg=20.0), 1 / 30, *limits) is None
+    assert implausible_motion(start, moved(metres=0.30), 0.001, *limits) is None  # judged over 1/30 s
+    assert implausible_motion(start, moved(metres=3.0), 1.0, *limits) is None  # 3 m/s
+    assert implausible_motion(start, moved(metres=5.0), 0.0, *limits) is None  # no usable time step
+    assert implausible_motion(start, moved(metres=5.0), 1 / 30, 0.0, 0.0) is None  # no limits
+    assert implausible_motion(start, moved(turn_deg=179.0), 1 / 30, 0.0, 720.0) is not None

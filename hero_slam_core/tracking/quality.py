@@ -2,13 +2,36 @@
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from statistics import median
 
+import numpy as np
+
 from ..config import TrackingConfig
+from ..geometry import invert_pose
 
 _HISTORY = 30
 _LOSS_FLOOR = 1e-6
+_SHORTEST_STEP_S = 1 / 30  # camera drivers bunch stamps; a motion limit is judged over a frame's time at least
+
+
+def implausible_motion(previous: np.ndarray, pose: np.ndarray, elapsed_s: float, max_speed_m_s: float,
+                       max_turn_deg_s: float) -> str | None:
+    """Why a camera cannot have gone from ``previous`` to ``pose`` (host camera-to-world) in
+    ``elapsed_s``: faster than either limit (0: none), over at least a 30-Hz frame's time. None
+    when it can, or without a usable time step (not positive: missing or repeated stamps)."""
+    if not elapsed_s > 0:
+        return None
+    span = max(elapsed_s, _SHORTEST_STEP_S)
+    distance = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
+    turn = invert_pose(previous)[:3, :3] @ pose[:3, :3]
+    angle = math.degrees(math.acos(min(1.0, max(-1.0, (float(np.trace(turn)) - 1) / 2))))
+    if not (0 < max_speed_m_s * span < distance or 0 < max_turn_deg_s * span < angle):
+        return None
+    return (f"the pose jumped {distance:.2f} m and {angle:.0f} deg in {elapsed_s:.3f} s since the last tracked frame "
+            f"(faster than tracking.max_speed_m_s = {max_speed_m_s:g} or max_turn_deg_s = {max_turn_deg_s:g}): "
+            "wrong matches, not motion")
 
 
 class TrackingQuality:
