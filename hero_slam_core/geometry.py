@@ -277,6 +277,13 @@ def invert_pose(pose: Array) -> Array:
     return xp.concatenate([top, pose[..., 3:, :]], -2)  # the bottom row (0, 0, 0, 1) as it is
 
 
+def rotation_angle(rotation: np.ndarray) -> np.ndarray | float:
+    """Angle (radians) of host rotation matrices (..., 3, 3), from the trace: how far a relative
+    rotation turned (clipped, so rounding past +-1 gives 0 or pi, not NaN)."""
+    cos = (np.trace(rotation, axis1=-2, axis2=-1) - 1) / 2
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
 def to_host(tensor: torch.Tensor) -> np.ndarray:
     """A tensor (a pose, a twist) as a float64 host array, for the pose algebra above."""
     return tensor.detach().cpu().numpy().astype(np.float64)

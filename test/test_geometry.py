@@ -16,6 +16,7 @@ from hero_slam_core.geometry import (
     orthonormalise,
     params_from_pose,
     pose_from_params,
+    rotation_angle,
     rotation_to_quaternion,
     se3_exp,
     se3_log,
@@ -216,3 +217,12 @@ def test_transform_points_is_r_x_plus_t_of_channel_first_points():
     moved = transform_points(pose[:3, :3], pose[:3, 3], points.permute(2, 0, 1).contiguous())
     assert moved.shape == (3, 5, 7)
     assert torch.allclose(moved.permute(1, 2, 0), points @ pose[:3, :3].T + pose[:3, 3], atol=1e-12)
+
+
+def test_rotation_angle_of_one_or_many_rotations():
+    angles = np.array([0.0, 0.3, 1.0, np.pi - 1e-3])
+    axes = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0.6, 0.8, 0]])
+    rotations = so3_exp(axes * angles[:, None])
+    np.testing.assert_allclose(rotation_angle(rotations), angles, atol=1e-6)
+    assert rotation_angle(rotations[1]) == pytest.approx(0.3)
+    assert rotation_angle(np.eye(3) * (1 + 1e-12)) == 0.0  # rounding past cos = 1 clipped, not NaN

@@ -9,7 +9,7 @@ from statistics import median
 import numpy as np
 
 from ..config import TrackingConfig
-from ..geometry import invert_pose
+from ..geometry import rotation_angle
 
 _HISTORY = 30
 _LOSS_FLOOR = 1e-6
@@ -25,8 +25,7 @@ def implausible_motion(previous: np.ndarray, pose: np.ndarray, elapsed_s: float,
         return None
     span = max(elapsed_s, _SHORTEST_STEP_S)
     distance = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
-    turn = invert_pose(previous)[:3, :3] @ pose[:3, :3]
-    angle = math.degrees(math.acos(min(1.0, max(-1.0, (float(np.trace(turn)) - 1) / 2))))
+    angle = math.degrees(rotation_angle(previous[:3, :3].T @ pose[:3, :3]))
     if not (0 < max_speed_m_s * span < distance or 0 < max_turn_deg_s * span < angle):
         return None
     return (f"the pose jumped {distance:.2f} m and {angle:.0f} deg in {elapsed_s:.3f} s since the last tracked frame "

@@ -31,6 +31,7 @@ from ..geometry import (
     PinholeProjection,
     invert_pose,
     pixel_directions,
+    rotation_angle,
     to_host,
     to_tensor,
     transform_points,
@@ -320,8 +321,8 @@ class WarpingTerm(TrackingTerm):
         """Forget the patch depth tests once the (host) pose has moved beyond ``_VISIBILITY_REFRESH``."""
         if self._mask_pose is not None:
             moved = invert_pose(self._mask_pose) @ pose
-            angle = np.arccos(np.clip((np.trace(moved[:3, :3]) - 1) / 2, -1, 1))
-            if np.linalg.norm(moved[:3, 3]) < _VISIBILITY_REFRESH[0] and angle < _VISIBILITY_REFRESH[1]:
+            distance, angle = _VISIBILITY_REFRESH
+            if np.linalg.norm(moved[:3, 3]) < distance and rotation_angle(moved[:3, :3]) < angle:
                 return
         for patch in (*self._patches, *self._gn_patches):
             patch.pop("consistent", None)
