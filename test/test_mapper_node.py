@@ -88,6 +88,17 @@ def quick_yaml(room, tmp_path_factory):
 
 
 
+def keyframe_messages(frame, stamp_ns: int) -> dict:
+    """A keyframe's four messages as the tracker sends them (rgb8, 32FC1, camera_info, pose; one stamp)."""
+    stamp = conv.ns_to_stamp(stamp_ns)
+    return {
+        "camera_info": conv.camera_info(frame.camera, stamp, "camera"),
+        "color": conv.rgb_image(frame.color, stamp, "camera"),
+        "depth": conv.depth_image(frame.depth, stamp, "camera", encoding="32FC1"),
+        "pose": conv.pose_stamped(frame.gt_pose, stamp, "odom"),
+    }
+
+
 class Graph(NodeGraph):
     """A mapper node and a feeder node (keyframe publishers, output recorders) on one executor."""
 
@@ -119,15 +130,8 @@ class Graph(NodeGraph):
                         and self.mapper._cloud_pub.get_subscription_count(), "publishers and subscriptions to match")
 
     def publish(self, frame, stamp_ns: int, parts=("camera_info", "color", "depth", "pose"), **replace) -> None:
-        """One keyframe as the tracker sends it (rgb8, 32FC1, camera_info, pose; one stamp)."""
-        stamp = conv.ns_to_stamp(stamp_ns)
-        messages = {
-            "camera_info": conv.camera_info(frame.camera, stamp, "camera"),
-            "color": conv.rgb_image(frame.color, stamp, "camera"),
-            "depth": conv.depth_image(frame.depth, stamp, "camera", encoding="32FC1"),
-            "pose": conv.pose_stamped(frame.gt_pose, stamp, "odom"),
-        }
-        messages.update(replace)
+        """One keyframe as the tracker sends it (see keyframe_messages)."""
+        messages = {**keyframe_messages(frame, stamp_ns), **replace}
         before = dict(self.mapper.counters)
         for name in parts:
             self.pubs[name].publish(messages[name])
@@ -730,11 +734,8 @@ def test_ctrl_c_saves_the_map_of_a_mapper_process(context, room, quick_yaml, tmp
         spin_until(lambda: all(p.get_subscription_count() for p in pubs.values()), "the mapper's subscriptions")
         t0 = start_ns()
         for k, i in enumerate(KEYFRAMES):
-            stamp = conv.ns_to_stamp(t0 + k * 166_666_667)
-            pubs["camera_info"].publish(conv.camera_info(room[i].camera, stamp, "camera"))
-            pubs["color"].publish(conv.rgb_image(room[i].color, stamp, "camera"))
-            pubs["depth"].publish(conv.depth_image(room[i].depth, stamp, "camera", encoding="32FC1"))
-            pubs["pose"].publish(conv.pose_stamped(room[i].gt_pose, stamp, "odom"))
+            for name, message in keyframe_messages(room[i], t0 + k * 166_666_667).items():
+                pubs[name].publish(message)
         last_ns = t0 + 2 * 166_666_667
         spin_until(lambda: clouds and conv.stamp_to_ns(clouds[-1].header.stamp) == last_ns, "the three keyframes' map")
         process.send_signal(signal.SIGINT)

@@ -172,6 +172,14 @@ def position(msg) -> np.ndarray:
     return np.array([p.x, p.y, p.z])
 
 
+def errors_to_truth(odometry, frames) -> tuple[np.ndarray, np.ndarray]:
+    """Each odometry position's distance from its frame's ground truth, relative to the first
+    frame's (the node starts at the identity), and those true positions."""
+    first = np.linalg.inv(frames[0].gt_pose)
+    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in frames])
+    return np.linalg.norm(np.array([position(m) for m in odometry]) - truth, axis=1), truth
+
+
 # ----------------------------------------------------------------------------- tracking
 
 
@@ -201,9 +209,7 @@ def test_tracks_jittered_frames_to_ground_truth_with_exact_stamps(graphs, room, 
                for m in got["odometry"])
 
     # Poses relative to the first frame's ground truth: the node starts at the identity.
-    first = np.linalg.inv(room[0].gt_pose)
-    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:n]])
-    errors = np.linalg.norm(np.array([position(m) for m in got["odometry"]]) - truth, axis=1)
+    errors, truth = errors_to_truth(got["odometry"], room[:n])
     assert errors.max() < 0.02, errors
     assert np.linalg.norm(truth[-1]) > 0.05  # it moved (measured 11 cm)
     assert [m.pose.covariance[0] for m in got["odometry"]] == [conv.TRACKING_VARIANCE["ok"]] * n
@@ -254,9 +260,7 @@ def test_frames_wider_than_the_target_are_binned_and_tracked_at_the_binned_size(
     n = len(room) - 1
     graph.spin_until(lambda: len(graph.received["odometry"]) == n and len(graph.received["keyframe/pose"]) == 2,
                      "the outputs of every frame", timeout=30)
-    first = np.linalg.inv(room[0].gt_pose)
-    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:n]])
-    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    errors, _ = errors_to_truth(graph.received["odometry"], room[:n])
     assert errors.max() < 0.02, errors
     assert conv.camera_from_info(graph.received["keyframe/camera_info"][0]) == room[0].camera  # binned intrinsics
     depth, _ = conv.depth_to_metres(graph.received["keyframe/depth"][1])
@@ -325,9 +329,7 @@ def compressed_frames_tracked(graph: Graph, room) -> None:
         graph.spin_until(lambda: graph.tracker.counters["depth"] > k, "the tracker to receive a frame")
     n = len(room) - 1
     graph.spin_until(lambda: len(graph.received["odometry"]) == n, "the odometry of every frame", timeout=30)
-    first = np.linalg.inv(room[0].gt_pose)
-    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:n]])
-    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    errors, _ = errors_to_truth(graph.received["odometry"], room[:n])
     assert errors.max() < 0.02, errors
     assert graph.tracker.counters["invalid"] == 0
 
@@ -870,7 +872,7 @@ def test_parameters_file_and_remapping(context, room, tmp_path):
         graph.close()
 
 
-def _input_reliability(node) -> dict[str, ReliabilityPolicy]:
+def _input_reliability(node) -> tuple[dict[str, ReliabilityPolicy], dict[str, list[ReliabilityPolicy]]]:
     """Each input topic's reliability as requested by the node and as the graph discovered it."""
     requested = {sub.topic_name: sub.qos_profile.reliability for sub in node.subscriptions
                  if sub.topic_name in node.topics.values()}
@@ -969,9 +971,7 @@ def test_depth_in_other_units_is_read_with_depth_scale(graphs, room):
                      "odometry of four frames and the first keyframe")
     depth, _ = conv.depth_to_metres(graph.received["keyframe/depth"][0])
     np.testing.assert_allclose(depth, room[0].depth, atol=3e-4)
-    first = np.linalg.inv(room[0].gt_pose)
-    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:4]])
-    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    errors, _ = errors_to_truth(graph.received["odometry"], room[:4])
     assert errors.max() < 0.02, errors
 
 
@@ -1015,9 +1015,7 @@ def test_distorted_images_are_undistorted_with_the_camera_info_distortion(graphs
     assert np.abs(undistorted - room[5].color)[inner].mean() < 0.5 * np.abs(as_sent - room[5].color)[inner].mean()
     depth, _ = conv.depth_to_metres(graph.received["keyframe/depth"][1])
     assert np.median(np.abs(depth - room[5].depth)[inner]) < 1e-3
-    first = np.linalg.inv(room[0].gt_pose)
-    truth = np.array([(first @ f.gt_pose)[:3, 3] for f in room[:6]])
-    errors = np.linalg.norm(np.array([position(m) for m in graph.received["odometry"]]) - truth, axis=1)
+    errors, _ = errors_to_truth(graph.received["odometry"], room[:6])
     assert errors.max() < 0.02, errors
 
 
